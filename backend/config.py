@@ -125,6 +125,10 @@ class LoopClosureConfig(Strict):
     max_correspondence: float = Field(0.3, gt=0, description="m, ICP correspondence gate")
     max_iterations: int = Field(20, ge=1)
     min_fitness: float = Field(0.6, ge=0, le=1, description="share of scan points with a partner")
+    fitness_over: Literal["all", "visible"] = Field(
+        "all", description="fitness over all query points, or only those inside the submap scans' view (backend/scan_view.py)")
+    view_beam_gap: float = Field(0.035, gt=0, description="rad; hits further apart in bearing leave an unseen gap")
+    min_visible: float = Field(0.3, ge=0, le=1, description="'visible' fitness: share of query points inside the view needed")
     max_rmse: float = Field(0.12, gt=0, description="m, RMSE of the inlier correspondences")
     voxel_size: float = Field(0.1, gt=0, description="m, clouds thinned to one point per cell")
     ambiguity_chi2: float = Field(16.27, gt=0, description="Mahalanobis^2 between two distinct solutions")

@@ -33,11 +33,12 @@ from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph
 from mmwave_slam.backend.keyframes import Keyframe
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.place_recognition import PlaceDatabase
+from mmwave_slam.backend.scan_view import ScanFans
 from mmwave_slam.frontend.geometry import se2, transform_xy
 from mmwave_slam.frontend.icp import compose, line_normals, point_to_line_covariance
 
 #: Outcomes of a candidate.
-REASONS = ("accepted", "too_few_points", "poor_fitness", "high_rmse", "ambiguous", "degenerate",
+REASONS = ("accepted", "too_few_points", "low_overlap", "poor_fitness", "high_rmse", "ambiguous", "degenerate",
            "inconsistent", "graph_update_failed")
 
 
@@ -65,18 +66,20 @@ class LoopRecord:
 
 @dataclass
 class _Target:
-    """A submap prepared for registration: points (M, 2), KD-tree, line normals, on-line mask."""
+    """A submap prepared for registration: points (M, 2), KD-tree, line normals, on-line mask and,
+    when known, what its scans saw (``fans``, for the "visible" fitness)."""
 
     xy: np.ndarray
     tree: cKDTree
     normals: np.ndarray
     on_line: np.ndarray
+    fans: ScanFans | None = None
 
     @classmethod
-    def build(cls, xy: np.ndarray, cfg: LoopClosureConfig) -> "_Target":
+    def build(cls, xy: np.ndarray, cfg: LoopClosureConfig, fans: ScanFans | None = None) -> "_Target":
         tree = cKDTree(xy)
         normals, linearity = line_normals(xy, tree, xy, cfg.normal_neighbours, cfg.normal_radius)
-        return cls(xy, tree, normals, linearity >= cfg.min_linearity)
+        return cls(xy, tree, normals, linearity >= cfg.min_linearity, fans)
 
 
 def _transform(source_xy: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -225,6 +228,10 @@ def verify(source_xy: np.ndarray, target_xy: np.ndarray | _Target, guesses: np.n
     poses, fit, rmses, scores = register_starts(source_xy, target, guesses, cfg)
     best = 0 if scores.min() >= cfg.ambiguity_ratio * scores[0] else int(np.argmin(scores))
     pose, fitness, rmse, score = poses[best], float(fit[best]), float(rmses[best]), float(scores[best])
+    if cfg.fitness_over == "visible" and target.fans is not None:
+        fitness, visible = visible_fitness(source_xy, target, pose, cfg)
+        if visible < cfg.min_visible:
+            return "low_overlap", pose, None, fitness, rmse
     if fitness < cfg.min_fitness:
         return "poor_fitness", pose, None, fitness, rmse
     if rmse > cfg.max_rmse:
@@ -240,6 +247,21 @@ def verify(source_xy: np.ndarray, target_xy: np.ndarray | _Target, guesses: np.n
     if degeneracy(cov)[0] < cfg.min_degeneracy_ratio:
         return "degenerate", pose, None, fitness, rmse
     return "accepted", pose, inflate_weak_direction(cov, cfg), fitness, rmse
+
+
+def visible_fitness(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cfg: LoopClosureConfig
+                    ) -> tuple[float, float]:
+    """(fitness, visible share) of ``source_xy`` at ``pose`` in the target frame: the share of the
+    points inside the view of the target's scans (:class:`~mmwave_slam.backend.scan_view.ScanFans`,
+    seen up to their hits + ``max_correspondence``) that have a partner within ``max_correspondence``,
+    and the share of all points inside that view. A query point the submap could not have seen
+    (beyond its walls, outside its field of view: a corridor driven the other way) does not count."""
+    world = _transform(source_xy, np.asarray(pose, dtype=np.float64)[None])[0]
+    if len(world) == 0:
+        return 0.0, 0.0
+    dist, _ = target.tree.query(world, distance_upper_bound=cfg.max_correspondence)
+    seen = target.fans.covers(world, cfg.view_beam_gap, cfg.max_correspondence) | np.isfinite(dist)
+    return float(np.isfinite(dist[seen]).mean()) if seen.any() else 0.0, float(seen.mean())
 
 
 def downsample(xy: np.ndarray, voxel: float) -> np.ndarray:
@@ -292,8 +314,11 @@ class LoopCloser:
 
     def submap(self, key: int) -> np.ndarray:
         """Planar points (N, 2) of keyframe ``key`` and its neighbours on both sides, in its frame."""
+        return self._join(self._submap_keys(key), key, False)
+
+    def _submap_keys(self, key: int) -> list[int]:
         k = self.config.submap_keyframes
-        return self._join(range(max(0, key - k), min(len(self.keyframes), key + k + 1)), key, False)
+        return list(range(max(0, key - k), min(len(self.keyframes), key + k + 1)))
 
     def search(self, key: int | None = None) -> list[LoopRecord]:
         """Search loops for keyframe ``key`` (default the newest, already in the updated graph);
@@ -353,12 +378,20 @@ class LoopCloser:
             self._targets.move_to_end(key)
             return self._targets[key]
         xy = self.submap(key)
-        target = _Target.build(xy, self.config) if len(xy) >= self.config.min_points else None
+        fans = self._fans(key) if self.config.fitness_over == "visible" else None
+        target = _Target.build(xy, self.config, fans) if len(xy) >= self.config.min_points else None
         self.target_builds += 1
         self._targets[key] = target
         if len(self._targets) > self.config.target_cache:
             self._targets.popitem(last=False)
         return target
+
+    def _fans(self, key: int) -> ScanFans:
+        """The view of the scans in keyframe ``key``'s submap, in its frame (current graph poses)."""
+        keys = self._submap_keys(key)
+        poses = self.graph.poses()[keys]
+        ref = poses[keys.index(key)]
+        return ScanFans.build(np.array([relative_pose(ref, p) for p in poses]), [self.keyframes[j].xy for j in keys])
 
     def _pose_candidates(self, key: int, eligible: np.ndarray) -> list[tuple[int, np.ndarray, str]]:
         cfg = self.config

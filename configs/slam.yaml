@@ -132,6 +132,13 @@ backend:
     max_correspondence: 0.3    # m, as frontend.icp.max_correspondence
     max_iterations: 20
     min_fitness: 0.6           # share of query points with a partner; same-place matches measured > 0.9
+    # Which query points the fitness counts (backend/scan_view.py): "all", or "visible" = only those inside
+    # the view of the candidate submap's scans (the fan from each scan's origin to its hits; bearings with no
+    # hit within view_beam_gap are unseen), so a place revisited the other way is not refused for the part
+    # of the query the submap never saw. Needs dense scans (a laser); sparse radar hits leave no fan.
+    fitness_over: all
+    view_beam_gap: 0.035       # rad; 2 beams of a 1 deg SICK LMS scan (one missing return still bridged)
+    min_visible: 0.3           # share of the query that must lie in the submap's view ("visible" only)
     max_rmse: 0.12             # m; same-place matches measured 0.03-0.06 m
     voxel_size: 0.1            # m, as frontend.icp.voxel_size
     ambiguity_chi2: 16.27      # chi2(3 dof) 99.9 %: two solutions this far apart are distinct
