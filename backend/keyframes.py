@@ -22,7 +22,9 @@ from mmwave_slam.frontend.scan import MergedScan
 class Keyframe:
     """One graph node: its key (0, 1, ...), time (s), wheel-odometry pose in ``odom`` and scan.
 
-    ``xy`` caches the planar scan points (N, 2) in ``base_link`` (moving points removed);
+    ``xy`` caches the planar scan points (N, 2) in ``base_link`` (moving points removed). A
+    :class:`~mmwave_slam.backend.pipeline.SlamPipeline` sets ``scan`` and ``xy`` to None once the
+    keyframe is delivered: the scan is then in its store (``SlamPipeline.keyframe_scan``).
     ``travelled`` is the wheel-odometry path length (m) from the first keyframe.
     """
 
@@ -36,11 +38,13 @@ class Keyframe:
     def __post_init__(self) -> None:
         self.odom = np.asarray(self.odom, dtype=np.float64)
         if self.xy is None:
-            if self.scan is None:
-                self.xy = np.zeros((0, 2))
-            else:
-                keep = ~self.scan.moving & np.isfinite(self.scan.points).all(axis=1)
-                self.xy = self.scan.points[keep, :2].copy()
+            self.xy = np.zeros((0, 2)) if self.scan is None else planar_xy(self.scan)
+
+
+def planar_xy(scan: MergedScan) -> np.ndarray:
+    """The planar points (N, 2) of a scan in ``base_link``, moving and non-finite points removed."""
+    keep = ~scan.moving & np.isfinite(scan.points).all(axis=1)
+    return scan.points[keep, :2].copy()
 
 
 class KeyframeSelector:

@@ -24,6 +24,7 @@ from __future__ import annotations
 from collections import Counter, OrderedDict
 from dataclasses import dataclass
 from itertools import zip_longest
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -275,6 +276,17 @@ class LoopCloser:
         self._travelled: list[float] = []
         self._targets: OrderedDict[int, _Target] = OrderedDict()
         self._next_search = 0
+        #: planar points (N, 2) of a keyframe whose ``xy`` was released (set by the pipeline's store)
+        self.stored_xy: Callable[[int], np.ndarray] | None = None
+
+    def keyframe_xy(self, key: int) -> np.ndarray:
+        """Planar points (N, 2) of keyframe ``key`` in its frame: its ``xy``, else from ``stored_xy``."""
+        xy = self.keyframes[key].xy
+        if xy is None:
+            if self.stored_xy is None:
+                raise KeyError(f"keyframe {key} has no points in memory and the loop closer no store")
+            xy = self.stored_xy(key)
+        return xy
 
     def add_keyframe(self, kf: Keyframe) -> None:
         """Register a keyframe (keys must come in order 0, 1, ...) and store its scan context."""
@@ -344,7 +356,7 @@ class LoopCloser:
         else:
             poses = self.graph.poses()[keys]
         ref = poses[keys.index(frame)]
-        parts = [transform_xy(se2(relative_pose(ref, p)), self.keyframes[k].xy) for k, p in zip(keys, poses)]
+        parts = [transform_xy(se2(relative_pose(ref, p)), self.keyframe_xy(k)) for k, p in zip(keys, poses)]
         return downsample(np.concatenate(parts), self.config.voxel_size) if parts else np.zeros((0, 2))
 
     def _target(self, key: int) -> _Target | None:

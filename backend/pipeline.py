@@ -30,7 +30,8 @@ from mmwave_slam.backend.candidates import Candidate, PoseOdometryConfig, chain_
 from mmwave_slam.backend.config import BackendConfig
 from mmwave_slam.backend.frontend_chain import FRONTEND_STAGES, FrontendChain
 from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph, as_array
-from mmwave_slam.backend.keyframes import Keyframe, KeyframeSelector
+from mmwave_slam.backend.keyframe_store import ScanStore
+from mmwave_slam.backend.keyframes import Keyframe, KeyframeSelector, planar_xy
 from mmwave_slam.backend.kinematics import relative_pose
 from mmwave_slam.backend.loop_closure import LoopCloser, LoopRecord
 from mmwave_slam.configs.robot import Robot, Strict
@@ -51,6 +52,8 @@ class PipelineConfig(Strict):
     seed: int = Field(0, description="seed of the run's numpy Generator (Doppler RANSAC, upsampler noise)")
     keyframe_lag: int = Field(1, ge=0, description="keyframes whose graph update + loop search may still "
                               "run on the worker thread when a new one is added (0: on the frame path)")
+    # 64 decoded scans: a loop submap needs 2 x submap_keyframes + 1 = 13; measured: no CPU change (docs/performance.md)
+    scan_cache: int = Field(64, ge=1, description="candidate scans kept decoded in RAM; the others are on disk")
 
 
 @dataclass
@@ -226,6 +229,9 @@ class SlamPipeline:
         self.final_poses: dict[int, np.ndarray] | None = None
         self._worker: ThreadPoolExecutor | None = None
         self._pending: deque[tuple[Future, Candidate]] = deque()   # on the worker, oldest first
+        self.store = ScanStore(cache=config.pipeline.scan_cache)
+        self._keyframe_candidate: dict[int, int] = {}               # keyframe key -> candidate index
+        self.backend.loops.stored_xy = lambda key: planar_xy(self.keyframe_scan(key))
 
     # --- feeding -----------------------------------------------------------------------------
 
@@ -271,6 +277,20 @@ class SlamPipeline:
         self._notify_poses(poses)
         return poses
 
+    def close(self) -> None:
+        """Delete the scan store's file (the pipeline's scans cannot be read after this)."""
+        self.store.close()
+
+    def candidate_scan(self, index: int):
+        """The scan (MergedScan, base_link) of candidate ``index``: in memory, else from the store."""
+        cand = self.frontend.candidates[index] if index < len(self.frontend.candidates) else None
+        scan = cand.scan if cand is not None and cand.index == index else None
+        return scan if scan is not None else self.store.get(index)
+
+    def keyframe_scan(self, key: int):
+        """The scan (MergedScan, base_link) of keyframe ``key`` (KeyError for an unknown key)."""
+        return self.candidate_scan(self._keyframe_candidate[key])
+
     def replay(self, candidates: list[Candidate], frames: list) -> list[KeyframeUpdate]:
         """Feed candidates computed by an earlier run (``reoptimize``) instead of events; ``frames``
         (FrameRecord list) replace the frame records (frontend latencies kept, graph/loop re-measured)."""
@@ -302,7 +322,7 @@ class SlamPipeline:
         """(key, time s, optimized pose in map, scan in base_link) of every keyframe."""
         self._join()
         poses = self.final_poses if self.final_poses is not None else self.backend.poses()
-        return [(u.key, u.t, poses[u.key], u.keyframe.scan) for u in self.updates if u.key in poses]
+        return [(u.key, u.t, poses[u.key], self.keyframe_scan(u.key)) for u in self.updates if u.key in poses]
 
     def latency(self) -> dict[str, dict[str, float]]:
         """Per-stage wall time per merged frame (ms): p50, p95, p99, max, mean; plus "total"."""
@@ -330,13 +350,18 @@ class SlamPipeline:
     def _candidates(self, cands: list[Candidate]) -> list[KeyframeUpdate]:
         out: list[KeyframeUpdate] = []
         for cand in cands:
+            if cand.scan is not None and cand.index not in self.store:
+                self.store.put(cand.index, cand.scan)
             try:
                 item = self.backend.select(cand)
             except Exception as exc:  # noqa: BLE001 - a refused candidate is counted, the run goes on
                 self._error("backend", f"candidate {cand.index}", exc)
+                cand.scan = None
                 continue
             if item is None:
+                cand.scan = None
                 continue
+            self._keyframe_candidate[item.keyframe.key] = cand.index
             lag = self.config.pipeline.keyframe_lag
             if lag == 0:
                 try:
@@ -394,10 +419,20 @@ class SlamPipeline:
                 listener(upd)
             except Exception as exc:  # noqa: BLE001 - a failing listener must not stop SLAM
                 self._error("listener", f"keyframe {upd.key}", exc)
+        self._release(upd.key, upd.keyframe)
         self._since_redraw += 1
         if any(r.accepted for r in upd.loops) or self._since_redraw >= self.config.pipeline.redraw_every:
             self._notify_poses(self.backend.poses() if poses is None else poses)
         return [upd]
+
+    def _release(self, key: int, kf: Keyframe) -> None:
+        """Drop the in-memory scan of a delivered keyframe (and its candidate): the store has it."""
+        index = self._keyframe_candidate.get(key)
+        if index is None or index not in self.store:
+            return
+        kf.scan, kf.xy = None, None
+        if index < len(self.frontend.candidates) and self.frontend.candidates[index].index == index:
+            self.frontend.candidates[index].scan = None
 
     def _notify_poses(self, poses: dict[int, np.ndarray]) -> None:
         self._since_redraw = 0

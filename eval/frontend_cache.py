@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -44,10 +45,13 @@ def frontend_hash(config, robot, log_path: str | Path) -> str:
 
 
 def save_frontend(path: str | Path, candidates: list[Candidate], frames: list[FrameRecord],
-                  scan_t: np.ndarray, scan_odom: np.ndarray, digest: str, info: dict) -> Path:
-    """Write the cache (``info``: JSON-able run facts such as counters, stored as text)."""
+                  scan_t: np.ndarray, scan_odom: np.ndarray, digest: str, info: dict,
+                  scan_of: Callable[[int], MergedScan] | None = None) -> Path:
+    """Write the cache (``info``: JSON-able run facts such as counters, stored as text).
+    ``scan_of(index)``: a candidate's scan when it is not in memory (``SlamPipeline.candidate_scan``)."""
     n = len(candidates)
-    sizes = np.array([len(c.scan) for c in candidates], dtype=np.int64)
+    scans = [c.scan if c.scan is not None or scan_of is None else scan_of(c.index) for c in candidates]
+    sizes = np.array([len(s) for s in scans], dtype=np.int64)
     out: dict[str, np.ndarray] = {
         "t": np.array([c.t for c in candidates]), "odom": np.array([c.odom for c in candidates]).reshape(n, 3),
         "offsets": np.concatenate([[0], np.cumsum(sizes)]),
@@ -61,7 +65,7 @@ def save_frontend(path: str | Path, candidates: list[Candidate], frames: list[Fr
         "frontend_hash": np.array(digest), "info": np.array(json.dumps(info, default=str)),
     }
     for name in SCAN_FIELDS:
-        parts = [getattr(c.scan, name) for c in candidates]
+        parts = [getattr(sc, name) for sc in scans]
         out[f"scan_{name}"] = np.concatenate(parts) if parts else np.zeros((0, 3) if name in ("points", "origin") else 0)
     out["wheel_delta"] = np.array([c.wheel_delta if c.wheel_delta is not None else np.zeros(3) for c in candidates]).reshape(n, 3)
     out["wheel_covariance"] = np.array([c.wheel_covariance if c.wheel_covariance is not None else np.zeros((3, 3))

@@ -74,8 +74,11 @@ def reoptimize(run_dir: str | Path, config: str | Path | SlamConfig, out_dir: st
     out.mkdir(parents=True, exist_ok=True)
     if out != run_dir:
         save_frontend(out / CACHE_NAME, cache["candidates"], cache["frames"], cache["scan_t"], cache["scan_odom"],
-                      digest, info)
-    metrics = write_outputs(pipe, smap, ctx, out)
+                      digest, info, scan_of=pipe.candidate_scan)
+    try:
+        metrics = write_outputs(pipe, smap, ctx, out)
+    finally:
+        pipe.close()
     metrics["reoptimize"] = {"frontend": "reused", "source": str(run_dir), "backend_wall_s": backend_s,
                              "previous_loops": old.get("loops"), "previous_keyframes": old.get("keyframes")}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=json_default))

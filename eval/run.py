@@ -124,8 +124,11 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
                   {"counts": dict(pipe.frontend.counts), "dropped": pipe.dropped(), "events": n,
                    "duration_s": ctx.duration_s, "frontend_wall_s": wall, "log_format": log.format,
                    "metadata": ctx.metadata, "damage": ctx.damage,
-                   "wheel_calibration": pipe.frontend.calibration.report()})
-    return write_outputs(pipe, smap, ctx, out)
+                   "wheel_calibration": pipe.frontend.calibration.report()}, scan_of=pipe.candidate_scan)
+    try:
+        return write_outputs(pipe, smap, ctx, out)
+    finally:
+        pipe.close()
 
 
 def write_online_outputs(pipe: SlamPipeline, smap: SlamMap, robot: Robot, cfg: SlamConfig, out: str | Path,

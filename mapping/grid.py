@@ -11,9 +11,13 @@ cell) and adds ``l_occupied`` at the return's cell. A ray without a return frees
 ``miss_clears`` (a lidar max-range beam, up to ``miss_range``); a radar reports no misses and its
 silence is not free space (``miss_clears: false``).
 
-Keyframes and clamping: each keyframe's contribution (sparse cells + summed log-odds) is kept, so
-:meth:`OccupancyGrid.update_poses` subtracts the old contribution and adds the re-drawn one when a
-keyframe's pose changed by more than ``pose_threshold`` / ``angle_threshold``. The grid stores the
+Keyframes and clamping: a keyframe's contribution (sparse cells + summed log-odds) is NOT kept (it
+is ~2-5x the size of the scan): only the pose it is drawn at and a ray source. When
+:meth:`OccupancyGrid.update_poses` moves a keyframe by more than ``pose_threshold`` /
+``angle_threshold``, its contribution at the old pose is recomputed from the rays (the same
+deterministic computation, so the same cells and values) and subtracted, and the new one added.
+The ray source is the rays given to :meth:`OccupancyGrid.integrate_rays`, or a callable
+(:meth:`OccupancyGrid.integrate_source`) that rebuilds them, e.g. from a keyframe store on disk. The grid stores the
 UNCLAMPED sum of all contributions; ``l_min`` / ``l_max`` clamp it when it is read. The sum is
 therefore independent of the order of integration and removal, and an incremental update equals a
 full redraw exactly (up to float rounding). The price: a cell seen free very often needs as many
@@ -23,7 +27,8 @@ the Doppler check, ``skip_moving``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -91,15 +96,14 @@ def ray_contribution(origins: np.ndarray, ends: np.ndarray, hit: np.ndarray, mod
     return cells, np.bincount(inverse, weights=vals, minlength=len(cells))
 
 
+Rays = tuple[np.ndarray, np.ndarray, np.ndarray]     # origins (N,2|3), ends (N,2|3) m base_link, hit (N,) bool
+
+
 @dataclass(eq=False)
 class _Keyframe:
-    pose: np.ndarray            # (3,) pose it is drawn at
-    origins: np.ndarray         # (N,2) base_link
-    ends: np.ndarray            # (N,2) base_link
-    hit: np.ndarray             # (N,) bool
+    pose: np.ndarray                    # (3,) pose it is drawn at
+    rays: Callable[[], Rays]            # the keyframe's rays, unfiltered (filtered on every use)
     model: RayModel
-    cells: np.ndarray = field(default=None)   # type: ignore[assignment]
-    values: np.ndarray = field(default=None)  # type: ignore[assignment]
 
 
 class OccupancyGrid:
@@ -149,17 +153,32 @@ class OccupancyGrid:
             new[self._i0 - lo_i:self._i0 - lo_i + h, self._j0 - lo_j:self._j0 - lo_j + w] = self._sum
         self._sum, self._i0, self._j0 = new, lo_i, lo_j
 
-    def _apply(self, kf: _Keyframe, sign: float) -> None:
-        if len(kf.cells) == 0:
-            return
-        i, j = unpack(kf.cells)
-        self._ensure(i, j)
-        self._sum[i - self._i0, j - self._j0] += sign * kf.values     # keys are unique per keyframe
+    def _filter(self, rays: Rays, model: RayModel, count: bool) -> Rays:
+        """Rays as float64 (N,2) with non-finite ones and returns beyond ``model.max_range`` removed
+        (counted in :attr:`dropped` when ``count``: the first drawing of a keyframe)."""
+        origins = np.asarray(rays[0], dtype=np.float64)[:, :2]
+        ends = np.asarray(rays[1], dtype=np.float64)[:, :2]
+        hit = np.asarray(rays[2], dtype=bool)
+        ok = np.isfinite(origins).all(axis=1) & np.isfinite(ends).all(axis=1)
+        far = np.zeros_like(ok)
+        if model.max_range is not None:
+            far = ok & hit & (np.hypot(*(ends - origins).T) > model.max_range)
+        if count:
+            self.dropped["non_finite"] += int(np.count_nonzero(~ok))
+            self.dropped["max_range"] += int(np.count_nonzero(far))
+        ok &= ~far
+        return origins[ok], ends[ok], hit[ok]
 
-    def _draw(self, kf: _Keyframe) -> None:
-        o, e = se2_apply(kf.pose, kf.origins), se2_apply(kf.pose, kf.ends)
-        kf.cells, kf.values = ray_contribution(o, e, kf.hit, kf.model, self.config)
-        self._apply(kf, +1.0)
+    def _apply(self, kf: _Keyframe, sign: float, count: bool = False) -> None:
+        """Add (sign +1) or subtract (-1) the contribution of ``kf`` at ``kf.pose``, computed now."""
+        origins, ends, hit = self._filter(kf.rays(), kf.model, count)
+        cells, values = ray_contribution(se2_apply(kf.pose, origins), se2_apply(kf.pose, ends), hit, kf.model,
+                                         self.config)
+        if len(cells) == 0:
+            return
+        i, j = unpack(cells)
+        self._ensure(i, j)
+        self._sum[i - self._i0, j - self._j0] += sign * values     # keys are unique per keyframe
 
     # --- integration -------------------------------------------------------------------------
     def integrate_rays(self, pose, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
@@ -167,17 +186,20 @@ class OccupancyGrid:
         """Draw rays (base_link (N,2) m) of one keyframe at ``pose``; returns its id.
 
         Rays with a non-finite coordinate, or whose return lies beyond ``model.max_range``, are
-        dropped and counted in :attr:`dropped`. Re-using an id replaces that keyframe.
+        dropped and counted in :attr:`dropped`. Re-using an id replaces that keyframe. The kept
+        rays stay in memory for re-drawing (use :meth:`integrate_source` to keep them elsewhere).
         """
-        origins = np.asarray(origins, dtype=np.float64)[:, :2]
-        ends = np.asarray(ends, dtype=np.float64)[:, :2]
-        hit = np.asarray(hit, dtype=bool)
-        ok = np.isfinite(origins).all(axis=1) & np.isfinite(ends).all(axis=1)
-        self.dropped["non_finite"] += int(np.count_nonzero(~ok))
-        if model.max_range is not None:
-            far = ok & hit & (np.hypot(*(ends - origins).T) > model.max_range)
-            self.dropped["max_range"] += int(np.count_nonzero(far))
-            ok &= ~far
+        kept = self._filter((origins, ends, hit), model, count=True)
+        return self._add(pose, lambda: kept, model, keyframe_id, count=False)
+
+    def integrate_source(self, pose, rays: Callable[[], Rays], model: RayModel,
+                         keyframe_id: int | None = None) -> int:
+        """Draw a keyframe whose rays (base_link, as for :meth:`integrate_rays`) ``rays()`` returns;
+        the grid keeps only the callable and calls it again whenever the keyframe is re-drawn or
+        removed (it must return the same rays every time). Returns the keyframe's id."""
+        return self._add(pose, rays, model, keyframe_id, count=True)
+
+    def _add(self, pose, rays: Callable[[], Rays], model: RayModel, keyframe_id: int | None, count: bool) -> int:
         pose = np.asarray(pose, dtype=np.float64).reshape(3)
         if not np.isfinite(pose).all():
             raise ValueError(f"keyframe pose must be finite, got {pose.tolist()}")
@@ -186,8 +208,8 @@ class OccupancyGrid:
         if keyframe_id in self._keyframes:
             self.remove(keyframe_id)
         self._next_id = max(self._next_id, keyframe_id + 1)
-        kf = _Keyframe(pose.copy(), origins[ok], ends[ok], hit[ok], model)
-        self._draw(kf)
+        kf = _Keyframe(pose.copy(), rays, model)
+        self._apply(kf, +1.0, count)
         self._keyframes[keyframe_id] = kf
         return keyframe_id
 
@@ -237,7 +259,7 @@ class OccupancyGrid:
                 continue
             self._apply(kf, -1.0)
             kf.pose = new.copy()
-            self._draw(kf)
+            self._apply(kf, +1.0)
             redrawn.append(kid)
         return redrawn
 
