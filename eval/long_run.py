@@ -191,13 +191,17 @@ def _row(a, b, upd_t, upd_ms, kf_t, graph_ms, loop_ms, loop_t, err_t, err_f, err
 
 def _composition(run: SimulatedRun, pipe, smap: SlamMap) -> dict:
     """MiB of numpy arrays held by each long-lived list (each array counted once, in this order);
-    the gtsam graph and Python object overhead are not arrays and not in it."""
+    the gtsam graph and Python object overhead are not arrays and not in it. ``scan_store_on_disk``:
+    the pipeline's scan file (disk, not RAM)."""
     seen: set = set()
     return {"sim_events": array_bytes(run.events, seen=seen) / MIB,
             "keyframe_scans": array_bytes([u.keyframe for u in pipe.updates], seen=seen) / MIB,
             "candidate_scans": array_bytes(pipe.frontend.candidates, seen=seen) / MIB,
             "frame_records": array_bytes(pipe.frontend.frames, seen=seen) / MIB,
             "map_grid": array_bytes([vars(smap.grid)], seen=seen) / MIB,
+            "place_descriptors": array_bytes([pipe.backend.loops.places._desc, pipe.backend.loops.places._ring],
+                                             seen=seen) / MIB,
+            "scan_store_on_disk": pipe.store.nbytes / MIB,
             "counts": {"events": len(run.events), "keyframes": len(pipe.updates),
                        "candidates": len(pipe.frontend.candidates), "frames": len(pipe.frontend.frames)}}
 
