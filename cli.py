@@ -337,7 +337,8 @@ def add_live(sub: Sub) -> None:
     parser.add_argument("--can-channel", help="CAN channel (default: the robot config's)")
     parser.add_argument("--no-configure", action="store_true", help="radars already run their chirp")
     parser.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C / SIGTERM)")
-    parser.add_argument("--config", help="SLAM config YAML for the online pipeline (default configs/slam.yaml)")
+    parser.add_argument("--config", help="SLAM config YAML for the online pipeline (default: the robot's "
+                        "`slam_config:` profile, configs/slam.yaml for the radar robots)")
     parser.add_argument("--no-slam", action="store_true", help="only record; do not run the online SLAM pipeline")
     parser.add_argument("--rerun", metavar="FILE.rrd|spawn", help="log radar points, wheels and the SLAM state to rerun")
 
@@ -363,10 +364,10 @@ def add_live(sub: Sub) -> None:
         pipe = smap = None
         if not args.no_slam:  # the same online pipeline an offline `run` uses, fed as events arrive
             from mmwave_slam.backend.pipeline import SlamPipeline
-            from mmwave_slam.eval.slam_config import load_slam_config
+            from mmwave_slam.eval.slam_config import load_slam_config, profile_path
             from mmwave_slam.mapping.slam_map import SlamMap
 
-            cfg = load_slam_config(args.config)
+            cfg = load_slam_config(args.config or profile_path(robot))
             pipe = SlamPipeline(robot, cfg, np.random.default_rng(cfg.pipeline.seed))
             smap = SlamMap(cfg.mapping).attach(pipe)
         from mmwave_slam.eval.viz import open_logger
@@ -444,7 +445,8 @@ def add_run(sub: Sub) -> None:
                             "graph.g2o, frontend.npz and metrics.json into --out.")
     parser.add_argument("log", help="recording: MCAP / rosbag2 folder / ROS 1 bag / CARMEN .clf/.log(.bz2)")
     parser.add_argument("--robot", help="robot name in configs/robots or a YAML path (default: the log's metadata)")
-    parser.add_argument("--config", help="SLAM config YAML (default configs/slam.yaml)")
+    parser.add_argument("--config", help="SLAM config YAML (default: the robot's profile, its `slam_config:` key: "
+                        "configs/slam.yaml for the radar robots, slam_lidar.yaml for carmen_lidar)")
     parser.add_argument("--topic", action="append", metavar="TOPIC=SENSOR", help="map a topic to a sensor (repeatable)")
     parser.add_argument("--reference", help="ground truth outside the log: TUM file or CARMEN *.gfs.log")
     parser.add_argument("--max-duration", type=float, help="stop after this many seconds of data (a prefix run)")

@@ -171,6 +171,8 @@ class Robot(Strict):
     radars: list[Radar] = Field(default_factory=list)
     lasers: list[Laser] = Field(default_factory=list, description="planar lasers (CARMEN logs)")
     topics: Topics = Topics()
+    slam_config: str = Field("slam.yaml", description="SLAM profile suited to this robot's sensors: a file in "
+                             "configs/ or a path; `run` and `compare` use it when no --config is given")
 
     @model_validator(mode="after")
     def _has_a_sensor(self) -> "Robot":

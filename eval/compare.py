@@ -46,7 +46,8 @@ class Task:
     def key(self) -> str:
         """16 hex digits of SHA-256 over everything the result depends on."""
         st = os.stat(self.log)
-        files = {"graph": [CONFIG_DIR / "slam.yaml"], "baseline": [CONFIG_DIR / "baseline.yaml", CONFIG_DIR / "slam.yaml"],
+        profiles = sorted(CONFIG_DIR.glob("slam*.yaml"))   # the robot's profile is one of these
+        files = {"graph": profiles, "baseline": [CONFIG_DIR / "baseline.yaml", CONFIG_DIR / "slam.yaml"],
                  "baseline_tuned": [CONFIG_DIR / "baseline_tuned_lidar.yaml", CONFIG_DIR / "baseline_tuned_radar.yaml",
                                     CONFIG_DIR / "slam.yaml"],
                  "dead_reckoning": []}[self.method]
@@ -77,16 +78,9 @@ def parse_sweep(items: list[str] | None) -> list[tuple[tuple[str, str], ...]]:
 def slam_config_with(overrides: Iterable[tuple[str, str]], path: Path | None = None) -> dict:
     """slam.yaml (or ``path``) as a dict with dotted ``overrides`` set (values parsed as YAML).
     Raises ConfigError for a key whose parent is not a section."""
-    data = read_yaml(path or CONFIG_DIR / "slam.yaml")
-    for key, raw in overrides:
-        node = data
-        *parents, leaf = key.split(".")
-        for part in parents:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"--sweep {key}: '{part}' is not a section of slam.yaml")
-        node[leaf] = yaml.safe_load(raw)
-    return data
+    from mmwave_slam.eval.slam_config import config_data_with
+
+    return config_data_with(overrides, path)
 
 
 def check_overrides(overrides: tuple[tuple[str, str], ...], tmp: Path) -> None:
@@ -201,9 +195,9 @@ def _run_dead_reckoning(task: Task, tdir: Path) -> dict:
 def _run_graph(task: Task, tdir: Path) -> dict:
     from mmwave_slam.eval.run import run_log
 
-    cfg = tdir / "slam.yaml"
-    cfg.write_text(yaml.safe_dump(slam_config_with(task.overrides)))
-    m = run_log(task.log, tdir, task.robot, cfg, progress=False, max_duration=task.max_duration)
+    # The robot's own SLAM profile (slam.yaml for radars, slam_lidar.yaml for CARMEN lasers) + the sweep point.
+    m = run_log(task.log, tdir, task.robot, None, progress=False, max_duration=task.max_duration,
+                overrides=task.overrides)
     lat = m["latency_ms"].get("total", {})
     return {"wall_s": m["wall_s"], "duration_s": m["duration_s"], "keyframes": m["keyframes"],
             "loops": m["loops"]["accepted"], "latency_p50_ms": lat.get("p50_ms"), "latency_p99_ms": lat.get("p99_ms"),

@@ -30,7 +30,7 @@ from mmwave_slam.configs import ConfigError
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.eval import trajectory as tr
 from mmwave_slam.eval.frontend_cache import CACHE_NAME, frontend_hash, save_frontend
-from mmwave_slam.eval.slam_config import SlamConfig, load_slam_config
+from mmwave_slam.eval.slam_config import SlamConfig, load_slam_config, profile_path
 from mmwave_slam.frontend.icp import compose
 from mmwave_slam.io.events import GroundTruthPose, LaserScan, RadarFrame
 from mmwave_slam.io.carmen import match_nearest
@@ -66,18 +66,25 @@ class RunContext:
 def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot | None = None,
             config: str | Path | SlamConfig | None = None, topic_map: dict | None = None,
             reference: str | Path | None = None, progress: bool = True, max_duration: float | None = None,
-            viz=None) -> dict:
+            viz=None, overrides: tuple[tuple[str, str], ...] = ()) -> dict:
     """Run SLAM over a log and write every output into ``out_dir``; returns the metrics dict.
 
     ``reference``: optional ground truth outside the log (TUM file or CARMEN ``*.gfs.log``);
     ``max_duration`` (s) stops after that much data (a prefix run, reported); ``viz``: an
-    :class:`~mmwave_slam.eval.viz.RerunLogger` (or None) fed every event. Raises ConfigError /
-    LogError for an unusable config, robot or log; damage part-way is reported, not raised.
+    :class:`~mmwave_slam.eval.viz.RerunLogger` (or None) fed every event. ``config`` None: the
+    robot's own profile (``Robot.slam_config``, e.g. slam_lidar.yaml for CARMEN lasers);
+    ``overrides``: dotted keys set on top of it. Raises ConfigError / LogError for an unusable
+    config, robot or log; damage part-way is reported, not raised.
     """
-    cfg = config if isinstance(config, SlamConfig) else load_slam_config(config)
+    if isinstance(config, SlamConfig):
+        cfg = config
+    elif config is not None:
+        cfg = load_slam_config(config, overrides)   # a bad config fails before the log is read
     log = open_log(log_path, robot, topic_map, recover=True)
     if log.robot is None:
         raise ConfigError(f"{log_path}: the log names no robot; pass --robot NAME|PATH")
+    if config is None:
+        cfg = load_slam_config(profile_path(log.robot), overrides)
     pipe = SlamPipeline(log.robot, cfg, np.random.default_rng(cfg.pipeline.seed))
     smap = SlamMap(cfg.mapping).attach(pipe)
     if viz is not None:
@@ -243,7 +250,9 @@ def icp_trajectory(candidates, fused_poses: bool = True) -> tuple[np.ndarray, np
 
 def summary_lines(m: dict) -> list[str]:
     """The one-screen summary of a metrics dict."""
-    lines = [f"log {m['log']} ({m['log_format']}), robot {m['robot']}: {m['duration_s']:.1f} s of data in "
+    over = "".join(f" {k}={v}" for k, v in (m.get("config_overrides") or {}).items())
+    lines = [f"log {m['log']} ({m['log_format']}), robot {m['robot']}, config {Path(str(m.get('config'))).name}{over}: "
+             f"{m['duration_s']:.1f} s of data in "
              f"{m['wall_s']:.1f} s wall (real-time factor {m['real_time_factor']:.2f}), peak RSS {m['peak_rss_mb']:.0f} MB",
              f"keyframes {m['keyframes']} of {m['candidates']} candidates; loops {m['loops']}",
              f"icp {m['icp']}", f"dropped {m['dropped'] or 'nothing'}"]
@@ -334,7 +343,8 @@ def _metrics(pipe: SlamPipeline, ctx: RunContext, kf_t, kf) -> dict:
     loops = pipe.backend.loop_counts()
     icp = {k[4:]: v for k, v in pipe.frontend.counts.items() if k.startswith("icp_")}
     return {"log": ctx.log_path, "log_format": ctx.log_format, "robot": ctx.robot.name,
-            "config": str(ctx.config.path), "metadata": ctx.metadata, "duration_s": ctx.duration_s,
+            "config": str(ctx.config.path),
+            "config_overrides": {k: v for k, v in ctx.config.overrides}, "metadata": ctx.metadata, "duration_s": ctx.duration_s,
             "wall_s": ctx.wall_s, "real_time_factor": ctx.duration_s / ctx.wall_s if ctx.wall_s > 0 else None,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "events": ctx.events, "merged_frames": len(pipe.frontend.frames),

@@ -155,3 +155,21 @@ def test_cluster_runs_tasks_on_a_local_two_worker_dask_cluster(corridor_log, tmp
         ex = execute(make_tasks([corridor_log], None, [()], methods=["dead_reckoning"]), tmp_path,
                      cluster=cluster.scheduler_address, progress=False)
     assert len(ex.ran) == 1 and "error" not in next(iter(ex.results.values()))
+
+
+def test_graph_profile_follows_the_robot(tmp_path):
+    """The graph pipeline takes the robot's own SLAM profile (CARMEN laser -> slam_lidar.yaml) with
+    the sweep point on top; an explicit config wins; a robot naming a missing profile is a ConfigError."""
+    from mmwave_slam.configs import CONFIG_DIR, ConfigError
+    from mmwave_slam.configs.robot import load_robot
+    from mmwave_slam.eval.slam_config import load_slam_config, profile_path
+
+    assert profile_path(load_robot("carmen_lidar")) == CONFIG_DIR / "slam_lidar.yaml"
+    assert profile_path(load_robot("carmen_as_radar")) == CONFIG_DIR / "slam_carmen_radar.yaml"
+    assert profile_path(load_robot("thesis_3radar")) == CONFIG_DIR / "slam.yaml"
+    lidar = load_slam_config(profile_path(load_robot("carmen_lidar")), [("frontend.icp.kernel", "0.4")])
+    assert lidar.frontend.icp.kernel == 0.4 and lidar.overrides == (("frontend.icp.kernel", "0.4"),)
+    assert lidar.backend.keyframes.min_distance == load_slam_config(CONFIG_DIR / "slam_lidar.yaml").backend.keyframes.min_distance
+    bad = load_robot("thesis_3radar").model_copy(update={"slam_config": "no_such_profile.yaml"})
+    with pytest.raises(ConfigError, match="no_such_profile.yaml"):
+        profile_path(bad)

@@ -5,6 +5,8 @@
 # only see the front half of their sector (docs/carmen.md).
 name: carmen_as_radar
 description: CARMEN log laser degraded to 3 x IWR1843AOP (front, left, right) at the laser pose
+# SLAM profile used by `run` / `compare` when no --config is given (the log's odometry and robot; docs/carmen.md).
+slam_config: slam_carmen_radar.yaml
 drive:
   # Not used when replaying a log; see carmen_lidar.yaml for the sources of these numbers.
   wheel_radius: 0.0825       # m, nominal Pioneer 2-DX class

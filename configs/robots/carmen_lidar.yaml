@@ -4,6 +4,8 @@
 # Intel (Seattle), fr079 and MIT CSAIL were recorded with Pioneer-class robots and SICK LMS lasers.
 name: carmen_lidar
 description: CARMEN log robot (Intel / fr079 / MIT CSAIL), SICK LMS front laser, odometry from the log
+# SLAM profile used by `run` / `compare` when no --config is given (dense planar laser; docs/carmen.md).
+slam_config: slam_lidar.yaml
 drive:
   # Not used when replaying a log (odometry is given as poses, not wheel rates). The Drive model
   # requires it; wheel numbers are nominal Pioneer 2-DX class values (not measured).
