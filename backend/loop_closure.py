@@ -403,7 +403,7 @@ class LoopCloser:
         keys = self._submap_keys(key)
         poses = self.graph.poses()[keys]
         ref = poses[keys.index(key)]
-        return ScanFans.build(np.array([relative_pose(ref, p) for p in poses]), [self.keyframes[j].xy for j in keys])
+        return ScanFans.build(np.array([relative_pose(ref, p) for p in poses]), [self.keyframe_xy(j) for j in keys])
 
     def _pose_candidates(self, key: int, eligible: np.ndarray) -> list[tuple[int, np.ndarray, str]]:
         cfg = self.config

@@ -60,3 +60,27 @@ def test_visible_fitness_ignores_what_the_submap_never_saw():
     assert verify(room, target, guesses, cfg_strict)[0] == "low_overlap"
     # a wrong pose puts the query's front walls in the submap's free space: they count against it
     assert visible_fitness(room, target, np.array([-0.6, 0.6, 0.0]), cfg_vis)[0] < 0.2   # measured 0.12
+
+
+def test_loop_closer_builds_fans_for_visible_fitness():
+    """The loop closer's submap targets carry the scans' fans only when the visible fitness is on."""
+    from mmwave_slam.backend.graph import PoseGraph
+    from mmwave_slam.backend.keyframes import Keyframe
+    from mmwave_slam.backend.loop_closure import LoopCloser
+
+    graph = PoseGraph()
+    room = room_scan(41)
+    for key in range(3):
+        graph.add_pose(key, (0.1 * key, 0.0, 0.0))
+        if key:
+            graph.add_between(key - 1, key, (0.1, 0.0, 0.0), np.eye(3) * 1e-4)
+        graph.update()
+    for cfg, has in [(LoopClosureConfig(), False), (LoopClosureConfig(fitness_over="visible"), True)]:
+        closer = LoopCloser(graph, cfg)
+        for key in range(3):
+            closer.add_keyframe(Keyframe(key, float(key), np.array([0.1 * key, 0.0, 0.0]), None, 0.1 * key, room - [0.1 * key, 0]))
+        target = closer._target(1)
+        assert (target.fans is not None) == has
+        if has:
+            assert len(target.fans.poses) == 3 and np.allclose(target.fans.poses[0], [-0.1, 0.0, 0.0], atol=1e-6)
+            assert target.fans.covers(np.array([[0.0, 0.0], [5.0, 0.0]]), np.radians(10.0), 0.3).tolist() == [True, False]
