@@ -119,6 +119,11 @@ class LoopClosureConfig(Strict):
     ring_key_candidates: int = Field(10, ge=1, description="nearest ring keys re-ranked by the full descriptor")
     max_descriptor_distance: float = Field(0.35, ge=0, le=1, description="scan-context cosine distance")
     submap_keyframes: int = Field(6, ge=0, description="neighbours each side joined into a submap")
+    submap: Literal["sequence", "space"] = Field(
+        "sequence", description="submap of the candidate's sequential neighbours, or also of keyframes near it in space")
+    submap_radius: float = Field(8.0, gt=0, description="m; 'space' submap: keyframes within it of the candidate")
+    submap_cell: float = Field(1.0, gt=0, description="m; 'space' submap: one keyframe per cell and heading quadrant")
+    submap_max_keyframes: int = Field(40, ge=0, description="'space' submap: at most this many, nearest first")
     min_points: int = Field(40, ge=3, description="fewer planar points: no search")
     yaw_guesses: tuple[float, ...] = Field((0.0, 0.3, -0.3), description="rad offsets of the ICP start")
     shift_guesses: tuple[float, ...] = Field((0.0, 1.0, -1.0), description="m along the guess's x axis")

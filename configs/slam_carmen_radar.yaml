@@ -131,6 +131,14 @@ backend:
     ring_key_candidates: 10    # Kim & Kim re-rank 10 ring-key neighbours
     max_descriptor_distance: 0.35   # cosine distance; Kim & Kim use 0.13-0.15 on dense lidar
     submap_keyframes: 6        # neighbours each side in a submap (~1.5 m of corridor each way)
+    # Submap a candidate is verified against: "sequence" = the candidate and submap_keyframes neighbours each
+    # side; "space" = also the keyframes of any time (eligible for the query) within submap_radius of it, one per
+    # submap_cell cell and heading quadrant, at most submap_max_keyframes nearest first, so a place revisited the
+    # other way meets the scans that looked at it from further along (docs/carmen.md "The full Intel log").
+    submap: sequence
+    submap_radius: 8.0         # m; about the far side of a corridor junction (engineering choice)
+    submap_cell: 1.0           # m; 2 keyframes apart at min_distance 0.5 m
+    submap_max_keyframes: 40   # bounds the submap's cost (~40 x 180 laser points before thinning)
     min_points: 40
     # Verification: point-to-line ICP from 3 x 3 starts (yaw +-0.3 rad, +-1 m along the guess's x).
     yaw_guesses: [0.0, 0.3, -0.3]

@@ -8,7 +8,8 @@ import pytest
 
 from mmwave_slam.backend.config import BackendConfig, LoopClosureConfig, load_backend_config
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
-from mmwave_slam.backend.loop_closure import REASONS, LoopRecord, verify
+from mmwave_slam.backend.loop_closure import REASONS, LoopRecord
+from mmwave_slam.backend.loop_verify import verify
 from mmwave_slam.backend.place_recognition import PlaceDatabase, shifted_distance
 from mmwave_slam.backend.pipeline import GraphBackend, KeyframeInput, OnlineBackend, PipelineSettings
 from mmwave_slam.backend.frontend_chain import FrontendChain
@@ -188,7 +189,7 @@ def test_loop_search_work_is_bounded_on_the_60s_corridor():
 def test_degenerate_corridor_match_is_inflated_along_the_axis():
     """Two parallel walls (a corridor along x): the match fixes y and yaw, not x. The degeneracy
     ratio is small, inflation raises only the along-axis variance, the refusal threshold refuses."""
-    from mmwave_slam.backend.loop_closure import _Target, degeneracy, inflate_weak_direction, register_starts
+    from mmwave_slam.backend.loop_verify import _Target, degeneracy, inflate_weak_direction, register_starts
     x = np.arange(-3.0, 3.0, 0.05)
     walls = np.concatenate([np.column_stack([x, np.full_like(x, 0.75)]), np.column_stack([x, np.full_like(x, -0.75)])])
     cfg = LoopClosureConfig(degenerate_ratio=0.05, weak_variance=1.0)

@@ -1,4 +1,4 @@
-"""Scan fans (backend/scan_view.py) and the "visible" loop fitness (backend/loop_closure.py)."""
+"""Scan fans (backend/scan_view.py) and the "visible" loop fitness (backend/loop_verify.py)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mmwave_slam.backend.config import LoopClosureConfig
-from mmwave_slam.backend.loop_closure import _Target, verify, visible_fitness
+from mmwave_slam.backend.loop_verify import _Target, verify, visible_fitness
 from mmwave_slam.backend.scan_view import ScanFans
 
 

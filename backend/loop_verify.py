@@ -1,0 +1,233 @@
+"""Loop verification: planar point-to-line registration of a query cloud onto a candidate submap, and
+the judgement of the result (fitness, RMSE, uniqueness, degeneracy).
+
+:func:`verify` registers from several starts (:func:`register_starts`: coarse-to-fine Gauss-Newton with
+Geman-McClure weights) and returns a reason ("accepted" or why not), the pose of the query in the
+submap's frame (x m, y m, yaw rad), its covariance (point-to-line Hessian + floor) and the fitness
+(share of query points with a partner within ``max_correspondence``; with ``fitness_over: visible``
+only the points inside the submap scans' view, :mod:`.scan_view`). Used by :mod:`.loop_closure`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mmwave_slam.backend.config import LoopClosureConfig
+from mmwave_slam.backend.kinematics import wrap_angle
+from mmwave_slam.backend.scan_view import ScanFans
+from mmwave_slam.frontend.icp import line_normals, point_to_line_covariance
+
+
+@dataclass
+class _Target:
+    """A submap prepared for registration: points (M, 2), KD-tree, line normals, on-line mask and,
+    when known, what its scans saw (``fans``, for the "visible" fitness)."""
+
+    xy: np.ndarray
+    tree: cKDTree
+    normals: np.ndarray
+    on_line: np.ndarray
+    fans: ScanFans | None = None
+
+    @classmethod
+    def build(cls, xy: np.ndarray, cfg: LoopClosureConfig, fans: ScanFans | None = None) -> "_Target":
+        tree = cKDTree(xy)
+        normals, linearity = line_normals(xy, tree, xy, cfg.normal_neighbours, cfg.normal_radius)
+        return cls(xy, tree, normals, linearity >= cfg.min_linearity, fans)
+
+
+def _transform(source_xy: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Points (N, 2) moved by each of ``poses`` (S, 3) -> (S, N, 2)."""
+    c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
+    x, y = source_xy[None, :, 0], source_xy[None, :, 1]
+    return np.stack([x * c - y * s + poses[:, :1], x * s + y * c + poses[:, 1:2]], axis=-1)
+
+
+def _residuals(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float):
+    """For each pose (S, 3): scan points in the target frame (S, N, 2), partner index, on-line mask,
+    point-to-line residual (0 off lines), per-point error (line residual, else point distance,
+    capped at the gate), found mask; one KD-tree query for all poses."""
+    world = _transform(source_xy, poses)
+    dist, idx = target.tree.query(world.reshape(-1, 2), distance_upper_bound=gate)
+    dist, idx = dist.reshape(world.shape[:2]), idx.reshape(world.shape[:2])
+    found = np.isfinite(dist)
+    safe = np.minimum(idx, len(target.xy) - 1)
+    line = found & target.on_line[safe]
+    resid = np.where(line, np.einsum("snd,snd->sn", target.normals[safe], world - target.xy[safe]), 0.0)
+    err = np.where(line, np.abs(resid), np.where(found, dist, gate))
+    return world, safe, line, resid, np.minimum(err, gate), found
+
+
+def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, iterations: int,
+                  cfg: LoopClosureConfig) -> np.ndarray:
+    """``iterations`` damped, Geman-McClure weighted point-to-line Gauss-Newton steps from every
+    pose (S, 3) at once; a pose stops when its step is below 1e-5 or it has < 3 line partners."""
+    poses = np.array(poses, dtype=np.float64).reshape(-1, 3)
+    damping = np.diag(cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64))
+    s2 = cfg.point_sigma ** 2
+    active = np.ones(len(poses), dtype=bool)
+    for _ in range(iterations):
+        if not active.any():
+            break
+        world, idx, line, resid, _, _ = _residuals(source_xy, target, poses[active], cfg.max_correspondence)
+        n = target.normals[idx]
+        lever = world - poses[active, None, :2]
+        jac = np.stack([n[..., 0], n[..., 1], -n[..., 0] * lever[..., 1] + n[..., 1] * lever[..., 0]], axis=-1)
+        w = np.where(line, (s2 / (s2 + resid ** 2)) ** 2, 0.0)
+        ok = line.sum(axis=1) >= 3
+        hess = np.einsum("sni,sn,snj->sij", jac, w, jac) + damping[None] * w.sum(axis=1)[:, None, None]
+        hess[~ok] = np.eye(3)
+        step = -np.linalg.solve(hess, np.einsum("sni,sn->si", jac, w * resid)[..., None])[..., 0]
+        step[~ok] = 0.0
+        moved = poses[active] + step
+        moved[:, 2] = wrap_angle(moved[:, 2])
+        poses[active] = moved
+        still = ok & (np.linalg.norm(step, axis=1) >= 1e-5)
+        active[np.flatnonzero(active)[~still]] = False
+    return poses
+
+
+def _scores(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pose (S, 3): fitness (share of points with a partner within ``gate``), RMSE (m) of their
+    errors, score (truncated mean squared error, m^2)."""
+    _, _, _, _, err, found = _residuals(source_xy, target, poses, gate)
+    if err.shape[1] == 0:
+        return np.zeros(len(poses)), np.full(len(poses), np.nan), np.full(len(poses), gate ** 2)
+    n = found.sum(axis=1)
+    rmse = np.sqrt(np.divide((err ** 2 * found).sum(axis=1), n, out=np.full(len(poses), np.nan), where=n > 0))
+    return found.mean(axis=1), rmse, np.mean(err ** 2, axis=1)
+
+
+def register(source_xy: np.ndarray, target: _Target, guess, cfg: LoopClosureConfig
+             ) -> tuple[np.ndarray, float, float, float]:
+    """Planar point-to-line ICP (Gauss-Newton, Geman-McClure weights, damped along directions the
+    scans leave unconstrained so the pose stays at the guess there) of ``source_xy`` (its frame)
+    onto ``target`` from ``guess`` (source pose in the target frame, x, y, yaw).
+
+    Returns (pose, fitness = share of points with a partner within ``max_correspondence``,
+    rmse of their errors in m, score = truncated mean squared error in m^2).
+    """
+    pose = _gauss_newton(source_xy, target, np.asarray(guess)[None], cfg.max_iterations, cfg)
+    fitness, rmse, score = _scores(source_xy, target, pose, cfg.max_correspondence)
+    return pose[0], float(fitness[0]), float(rmse[0]), float(score[0])
+
+
+def register_starts(source_xy: np.ndarray, target: _Target, guesses: np.ndarray, cfg: LoopClosureConfig
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Coarse-to-fine registration from several starts (S, 3): ``coarse_iterations`` steps from
+    every start, then the first start and the ``refine_starts`` best scoring others continue to
+    ``max_iterations``. Returns poses (S, 3), fitness, rmse (m), score (m^2) per start (the
+    unrefined starts keep their coarse result)."""
+    guesses = np.asarray(guesses, dtype=np.float64).reshape(-1, 3)
+    coarse = min(cfg.coarse_iterations, cfg.max_iterations)
+    poses = _gauss_newton(source_xy, target, guesses, coarse, cfg)
+    fitness, rmse, score = _scores(source_xy, target, poses, cfg.max_correspondence)
+    rest = cfg.max_iterations - coarse
+    if rest > 0:
+        others = 1 + np.argsort(score[1:], kind="stable")[: cfg.refine_starts]
+        fine = np.concatenate([[0], others]).astype(int)
+        poses[fine] = _gauss_newton(source_xy, target, poses[fine], rest, cfg)
+        fitness[fine], rmse[fine], score[fine] = _scores(source_xy, target, poses[fine], cfg.max_correspondence)
+    return poses, fitness, rmse, score
+
+
+def covariance(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cfg: LoopClosureConfig
+               ) -> np.ndarray:
+    """Covariance (target frame, m^2 / rad^2) of the registered pose from the point-to-line Hessian
+    of its correspondences (:func:`~mmwave_slam.frontend.icp.point_to_line_covariance`) + ``sigma_floor``."""
+    world, idx, line, _, _, _ = _residuals(source_xy, target, np.asarray(pose)[None], cfg.max_correspondence)
+    world, idx, line = world[0], idx[0], line[0]
+    floor = np.diag(np.square(cfg.sigma_floor))
+    if line.sum() < 3:
+        return np.diag(cfg.max_variance) + floor
+    return point_to_line_covariance(world[line], target.xy[idx[line]], target.normals[idx[line]], pose,
+                                    cfg.point_sigma, cfg.max_variance) + floor
+
+
+def degeneracy(cov: np.ndarray) -> tuple[float, np.ndarray]:
+    """Ratio of the weakest to the strongest position information of ``cov`` (0 = unconstrained
+    along one direction, 1 = isotropic) and that weakest direction (unit 2-vector, cov's frame)."""
+    info = np.linalg.inv(np.asarray(cov)[:2, :2])
+    vals, vecs = np.linalg.eigh(0.5 * (info + info.T))
+    return float(vals[0] / vals[1]), vecs[:, 0]
+
+
+def inflate_weak_direction(cov: np.ndarray, cfg: LoopClosureConfig) -> np.ndarray:
+    """Corridor aliasing guard: when the position information is degenerate (ratio below
+    ``degenerate_ratio``), raise the variance along the weak direction to ``weak_variance`` m^2
+    (the match then constrains only the cross-corridor offset and the yaw)."""
+    ratio, weak = degeneracy(cov)
+    if ratio >= cfg.degenerate_ratio:
+        return cov
+    out = np.array(cov, dtype=np.float64)
+    along = float(weak @ out[:2, :2] @ weak)
+    out[:2, :2] += max(cfg.weak_variance - along, 0.0) * np.outer(weak, weak)
+    return out
+
+
+def verify(source_xy: np.ndarray, target_xy: np.ndarray | _Target, guesses: np.ndarray, cfg: LoopClosureConfig
+           ) -> tuple[str, np.ndarray, np.ndarray | None, float, float]:
+    """Register from every guess (the first is the preferred one; :func:`register_starts`) and judge.
+
+    The first guess's solution is kept unless another scores clearly better (its score below
+    ``ambiguity_ratio`` x the first's). Returns (reason, pose, covariance, fitness, rmse); reason is
+    "accepted" or why not. Another solution almost as good (chosen score >= ``ambiguity_ratio`` x
+    its score) that differs by more than ``ambiguity_chi2`` under the chosen one's covariance
+    makes the match "ambiguous"; solutions spread along a direction the scans do not constrain
+    (a corridor's axis) do not. A degenerate match has its weak direction inflated
+    (:func:`inflate_weak_direction`); below ``min_degeneracy_ratio`` it is refused ("degenerate").
+    """
+    target = target_xy if isinstance(target_xy, _Target) else _Target.build(target_xy, cfg)
+    poses, fit, rmses, scores = register_starts(source_xy, target, guesses, cfg)
+    best = 0 if scores.min() >= cfg.ambiguity_ratio * scores[0] else int(np.argmin(scores))
+    pose, fitness, rmse, score = poses[best], float(fit[best]), float(rmses[best]), float(scores[best])
+    if cfg.fitness_over == "visible" and target.fans is not None:
+        fitness, visible = visible_fitness(source_xy, target, pose, cfg)
+        if visible < cfg.min_visible:
+            return "low_overlap", pose, None, fitness, rmse
+    if fitness < cfg.min_fitness:
+        return "poor_fitness", pose, None, fitness, rmse
+    if rmse > cfg.max_rmse:
+        return "high_rmse", pose, None, fitness, rmse
+    cov = covariance(source_xy, target, pose, cfg)
+    info = np.linalg.inv(cov)
+    diff = poses - pose
+    diff[:, 2] = wrap_angle(diff[:, 2])
+    similar = (score >= cfg.ambiguity_ratio * scores) & (np.einsum("si,ij,sj->s", diff, info, diff) > cfg.ambiguity_chi2)
+    similar[best] = False
+    if similar.any():
+        return "ambiguous", pose, None, fitness, rmse
+    if degeneracy(cov)[0] < cfg.min_degeneracy_ratio:
+        return "degenerate", pose, None, fitness, rmse
+    return "accepted", pose, inflate_weak_direction(cov, cfg), fitness, rmse
+
+
+def visible_fitness(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cfg: LoopClosureConfig
+                    ) -> tuple[float, float]:
+    """(fitness, visible share) of ``source_xy`` at ``pose`` in the target frame: the share of the
+    points inside the view of the target's scans (:class:`~mmwave_slam.backend.scan_view.ScanFans`,
+    seen up to their hits + ``max_correspondence``) that have a partner within ``max_correspondence``,
+    and the share of all points inside that view. A query point the submap could not have seen
+    (beyond its walls, outside its field of view: a corridor driven the other way) does not count."""
+    world = _transform(source_xy, np.asarray(pose, dtype=np.float64)[None])[0]
+    if len(world) == 0:
+        return 0.0, 0.0
+    dist, _ = target.tree.query(world, distance_upper_bound=cfg.max_correspondence)
+    seen = target.fans.covers(world, cfg.view_beam_gap, cfg.max_correspondence) | np.isfinite(dist)
+    return float(np.isfinite(dist[seen]).mean()) if seen.any() else 0.0, float(seen.mean())
+
+
+def downsample(xy: np.ndarray, voxel: float) -> np.ndarray:
+    """One point (the mean) per occupied ``voxel`` x ``voxel`` m cell (cells in row-major order)."""
+    if len(xy) == 0:
+        return xy
+    cells = np.floor(xy / voxel).astype(np.int64)
+    cells -= cells.min(axis=0)
+    code = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
+    _, inverse, counts = np.unique(code, return_inverse=True, return_counts=True)
+    sums = np.column_stack([np.bincount(inverse, xy[:, 0], len(counts)), np.bincount(inverse, xy[:, 1], len(counts))])
+    return sums / counts[:, None]
