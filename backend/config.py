@@ -124,6 +124,8 @@ class LoopClosureConfig(Strict):
     submap_radius: float = Field(8.0, gt=0, description="m; 'space' submap: keyframes within it of the candidate")
     submap_cell: float = Field(1.0, gt=0, description="m; 'space' submap: one keyframe per cell and heading quadrant")
     submap_max_keyframes: int = Field(40, ge=0, description="'space' submap: at most this many, nearest first")
+    submap_line_of_sight: bool = Field(
+        False, description="'space' submap: only keyframes whose scan saw the candidate's position (backend/scan_view.py)")
     min_points: int = Field(40, ge=3, description="fewer planar points: no search")
     yaw_guesses: tuple[float, ...] = Field((0.0, 0.3, -0.3), description="rad offsets of the ICP start")
     shift_guesses: tuple[float, ...] = Field((0.0, 1.0, -1.0), description="m along the guess's x axis")

@@ -120,8 +120,10 @@ class LoopCloser:
         """Keys of keyframe ``key``'s submap: its ``submap_keyframes`` neighbours on both sides and, with
         ``submap: space``, the ``eligible`` keyframes (mask over keys; default all) of any time whose graph
         position lies within ``submap_radius`` m of it, thinned to one per ``submap_cell`` m cell and
-        heading quadrant and at most ``submap_max_keyframes`` of those, nearest first. A place driven the
-        other way before is then matched against the scans that looked at it from further along."""
+        heading quadrant and at most ``submap_max_keyframes`` of those, nearest first; with
+        ``submap_line_of_sight`` only those with a line of sight to the candidate's position in their scan
+        (:meth:`ScanFans.open_towards`: not a room behind a wall, not facing away). A place driven the
+        other way before then meets the scans that looked at it."""
         cfg = self.config
         n = len(self.keyframes)
         keys = set(range(max(0, key - cfg.submap_keyframes), min(n, key + cfg.submap_keyframes + 1)))
@@ -137,7 +139,12 @@ class LoopCloser:
             cell = np.floor(poses[cand, :2] / cfg.submap_cell).astype(np.int64)
             quadrant = np.floor(np.mod(poses[cand, 2], 2 * np.pi) / (np.pi / 2)).astype(np.int64) % 4
             _, first = np.unique(np.column_stack([cell, quadrant]), axis=0, return_index=True)
-            keys.update(int(k) for k in cand[np.sort(first)][: cfg.submap_max_keyframes])
+            cand = np.array(sorted(set(cand[np.sort(first)].tolist()) - keys), dtype=np.int64)
+            cand = cand[np.argsort(dist[cand], kind="stable")]
+            if cfg.submap_line_of_sight and len(cand):    # only scans with a free view of the candidate
+                fans = ScanFans.build(poses[cand], [self.keyframe_xy(int(k)) for k in cand])
+                cand = cand[fans.open_towards(poses[key, :2], cfg.view_beam_gap, 0.0)[:, 0]]
+            keys.update(int(k) for k in cand[: cfg.submap_max_keyframes])
         return sorted(keys)
 
     def search(self, key: int | None = None) -> list[LoopRecord]:

@@ -45,9 +45,13 @@ class ScanFans:
 
     def covers(self, xy: np.ndarray, beam_gap: float, margin: float) -> np.ndarray:
         """Mask (N,) of the points ``xy`` (N, 2, submap frame) inside the view of at least one scan."""
+        return self.covers_each(xy, beam_gap, margin).any(axis=0)
+
+    def covers_each(self, xy: np.ndarray, beam_gap: float, margin: float) -> np.ndarray:
+        """Mask (K, N): point n of ``xy`` (N, 2, submap frame) inside the view of scan k."""
         xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        seen = np.zeros(len(xy), dtype=bool)
-        for pose, b, r in zip(self.poses, self.bearings, self.ranges):
+        seen = np.zeros((len(self.poses), len(xy)), dtype=bool)
+        for k, (pose, b, r) in enumerate(zip(self.poses, self.bearings, self.ranges)):
             if len(b) == 0:
                 continue
             c, s = np.cos(pose[2]), np.sin(pose[2])
@@ -60,5 +64,26 @@ class ScanFans:
             near_lo, near_hi = np.abs(bq - b[lo]) <= beam_gap / 2, np.abs(bq - b[hi]) <= beam_gap / 2
             reach = np.where(bracket, np.maximum(r[lo], r[hi]),
                              np.where(near_lo & near_hi, np.maximum(r[lo], r[hi]), np.where(near_lo, r[lo], r[hi])))
-            seen |= (bracket | near_lo | near_hi) & (rq <= reach + margin)
+            seen[k] = (bracket | near_lo | near_hi) & (rq <= reach + margin)
         return seen
+
+    def open_towards(self, xy: np.ndarray, beam_gap: float, margin: float) -> np.ndarray:
+        """Mask (K, N): point n of ``xy`` (N, 2, submap frame) lies within scan k's bearing span and no hit
+        of scan k within ``beam_gap`` / 2 of its bearing is nearer than its range - ``margin`` (a line of
+        sight; bearings with no return count as open: a long corridor's far end)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        open_ = np.zeros((len(self.poses), len(xy)), dtype=bool)
+        for k, (pose, b, r) in enumerate(zip(self.poses, self.bearings, self.ranges)):
+            if len(b) == 0:
+                continue
+            c, s = np.cos(pose[2]), np.sin(pose[2])
+            dx, dy = xy[:, 0] - pose[0], xy[:, 1] - pose[1]
+            bq = np.arctan2(-s * dx + c * dy, c * dx + s * dy)
+            rq = np.hypot(dx, dy)
+            lo = np.searchsorted(b, bq - beam_gap / 2)
+            hi = np.searchsorted(b, bq + beam_gap / 2, side="right")
+            idx = lo[:, None] + np.arange(max(int((hi - lo).max()), 1))[None]
+            inside = idx < hi[:, None]
+            nearest = np.where(inside, r[np.minimum(idx, len(b) - 1)], np.inf).min(axis=1)
+            open_[k] = (b[0] <= bq) & (bq <= b[-1]) & (nearest >= rq - margin)
+        return open_

@@ -13,6 +13,7 @@ from mmwave_slam.backend.keyframes import Keyframe
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.loop_closure import LoopCloser
 from mmwave_slam.backend.loop_verify import verify
+from mmwave_slam.backend.scan_view import ScanFans
 
 STEP = 0.5          # m between keyframes (slam_lidar.yaml keyframes.min_distance)
 
@@ -67,24 +68,43 @@ def closer_for(poses, scans, cfg: LoopClosureConfig) -> LoopCloser:
 
 def test_space_submap_keys_reach_along_the_corridor_and_respect_eligibility(there_and_back):
     poses, scans = there_and_back
-    cfg = LoopClosureConfig(submap="space", submap_radius=4.0, submap_cell=1.0, submap_max_keyframes=40)
+    cfg = LoopClosureConfig(submap="space", submap_radius=4.0, submap_cell=1.0, submap_max_keyframes=40,
+                            submap_line_of_sight=False)
     closer = closer_for(poses, scans, cfg)
     west = int(np.sum(poses[:, 2] == np.pi))
     match = int(np.argmin(np.abs(poses[:west, 0])))  # westbound at x = 0
-    seq = LoopClosureConfig().submap_keyframes
+    seq = set(range(match - cfg.submap_keyframes, match + cfg.submap_keyframes + 1))
     eligible = np.arange(len(poses)) < west           # the whole westbound pass, as for an eastbound query
     keys = closer.submap_keys(match, eligible)
     x = poses[keys, 0]
-    assert set(range(match - seq, match + seq + 1)) <= set(keys)
+    assert seq <= set(keys)
     assert np.all(np.abs(x) <= 4.0 + 1e-9) and x.max() >= 3.5 and x.min() <= -3.5
     # thinned to one keyframe per 1 m cell (and heading quadrant) besides the sequential neighbours
-    extra = sorted(set(keys) - set(range(match - seq, match + seq + 1)))
+    extra = sorted(set(keys) - seq)
     assert len(extra) == len({int(np.floor(poses[k, 0])) for k in extra})
     # keyframes not eligible for the query (the eastbound pass) never enter, and the cap holds
     assert all(k < west for k in keys)
     capped = closer_for(poses, scans, cfg.model_copy(update={"submap_max_keyframes": 2}))
-    assert len(set(capped.submap_keys(match, eligible)) - set(range(match - seq, match + seq + 1))) <= 2
+    assert len(set(capped.submap_keys(match, eligible)) - seq) <= 2
     assert closer.submap_keys(match, eligible) == keys            # deterministic
+    # line of sight: only the westbound keyframes east of the candidate look towards it
+    sight = closer_for(poses, scans, cfg.model_copy(update={"submap_line_of_sight": True}))
+    extra = sorted(set(sight.submap_keys(match, eligible)) - seq)
+    assert extra and np.all(poses[extra, 0] > poses[match, 0])
+
+
+def test_line_of_sight_is_blocked_by_a_nearer_hit_and_needs_the_field_of_view():
+    """A 180 deg scan at the origin facing +x with a wall at x = 2 (|y| < 1): a point at x = 3 behind the
+    wall is blocked, one at x = 1.5 in front of it is open, x = 5 past the wall's end (y = 2) is open
+    (no return there), and a point behind the scanner (x = -1) is outside its field of view."""
+    bearings = np.radians(np.arange(-90, 90, 1.0))
+    r = np.where(np.abs(2.0 * np.tan(bearings)) < 1.0, 2.0 / np.cos(bearings), np.inf)
+    ok = np.isfinite(r)
+    scan = np.column_stack([r[ok] * np.cos(bearings[ok]), r[ok] * np.sin(bearings[ok])])
+    scan = np.concatenate([scan, [[0.0, -4.0], [0.0, 4.0]]])          # the side walls bound the field of view
+    fans = ScanFans.build(np.zeros((1, 3)), [scan])
+    pts = np.array([[3.0, 0.0], [1.5, 0.2], [5.0, 4.0], [-1.0, 0.0]])
+    assert fans.open_towards(pts, np.radians(2.0), 0.0)[0].tolist() == [False, True, True, False]
 
 
 def test_reversed_revisit_passes_with_a_space_submap_only(there_and_back):
@@ -99,7 +119,7 @@ def test_reversed_revisit_passes_with_a_space_submap_only(there_and_back):
     guesses = np.array([truth + [0.05, -0.1, 0.03]])
     out = {}
     for mode in ("sequence", "space"):
-        cfg = LoopClosureConfig(submap=mode, submap_radius=8.0, yaw_guesses=(0.0,), shift_guesses=(0.0,))
+        cfg = LoopClosureConfig(submap=mode, submap_radius=8.0, yaw_guesses=(0.0,), shift_guesses=(0.0,))  # line of sight on
         closer = closer_for(poses, scans, cfg)
         out[mode] = verify(closer.local_cloud(query), closer._target(match, eligible), guesses, cfg)
     assert out["sequence"][0] == "poor_fitness" and out["sequence"][3] < 0.55, out["sequence"][::3]   # measured 0.49
