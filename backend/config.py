@@ -124,6 +124,8 @@ class LoopClosureConfig(Strict):
     submap_radius: float = Field(8.0, gt=0, description="m; 'space' submap: keyframes within it of the candidate")
     submap_cell: float = Field(1.0, gt=0, description="m; 'space' submap: one keyframe per cell and heading quadrant")
     submap_max_keyframes: int = Field(40, ge=0, description="'space' submap: at most this many, nearest first")
+    submap_span: int | None = Field(
+        None, ge=0, description="'space' submap: only keyframes at most this many keys from the candidate (None: any)")
     submap_line_of_sight: bool = Field(
         False, description="'space' submap: only keyframes whose scan saw the candidate's position (backend/scan_view.py)")
     min_points: int = Field(40, ge=3, description="fewer planar points: no search")

@@ -120,7 +120,9 @@ class LoopCloser:
         """Keys of keyframe ``key``'s submap: its ``submap_keyframes`` neighbours on both sides and, with
         ``submap: space``, the ``eligible`` keyframes (mask over keys; default all) of any time whose graph
         position lies within ``submap_radius`` m of it, thinned to one per ``submap_cell`` m cell and
-        heading quadrant and at most ``submap_max_keyframes`` of those, nearest first; with
+        heading quadrant and at most ``submap_max_keyframes`` of those, nearest first (with ``submap_span``
+        only those at most that many keys from the candidate: its own pass, whose poses relative to it rest
+        on a short odometry chain, not on other passes not yet tied by loops); with
         ``submap_line_of_sight`` only those with a line of sight to the candidate's position in their scan
         (:meth:`ScanFans.open_towards`: not a room behind a wall, not facing away). A place driven the
         other way before then meets the scans that looked at it."""
@@ -131,6 +133,8 @@ class LoopCloser:
             poses = self.graph.poses()[:n]
             dist = np.hypot(*(poses[:, :2] - poses[key, :2]).T)
             near = dist <= cfg.submap_radius
+            if cfg.submap_span is not None:            # only the candidate's own pass: a short odometry chain
+                near &= np.abs(np.arange(n) - key) <= cfg.submap_span
             if eligible is not None:
                 near[: len(eligible)] &= eligible
                 near[len(eligible):] = False

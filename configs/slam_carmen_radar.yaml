@@ -139,6 +139,7 @@ backend:
     submap_radius: 8.0         # m; about the far side of a corridor junction (engineering choice)
     submap_cell: 1.0           # m; 2 keyframes apart at min_distance 0.5 m
     submap_max_keyframes: 40   # bounds the submap's cost (~40 x 180 laser points before thinning)
+    submap_span: null          # keys from the candidate a spatial submap draws from (null: any time)
     # true: only keyframes whose scan has a line of sight to the candidate (no room behind a wall). Full Intel
     # log, radius 10 m: keyframe ATE 0.232 -> 0.287 m (600 s prefix 0.234 -> 0.120 m); 6 m: 0.152 -> 0.153 m
     # (600 s 0.104 -> 0.132 m). Not worth its cost at the radius used (docs/carmen.md).

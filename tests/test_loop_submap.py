@@ -87,6 +87,11 @@ def test_space_submap_keys_reach_along_the_corridor_and_respect_eligibility(ther
     capped = closer_for(poses, scans, cfg.model_copy(update={"submap_max_keyframes": 2}))
     assert len(set(capped.submap_keys(match, eligible)) - seq) <= 2
     assert closer.submap_keys(match, eligible) == keys            # deterministic
+    # span: only the candidate's own pass (both passes allowed here; the eastbound one lies ~40 keys away)
+    both = closer.submap_keys(match)
+    assert any(k >= west for k in both)
+    spanned = closer_for(poses, scans, cfg.model_copy(update={"submap_span": 10})).submap_keys(match)
+    assert spanned and all(abs(k - match) <= 10 for k in spanned) and set(spanned) <= set(both)
     # line of sight: only the westbound keyframes east of the candidate look towards it
     sight = closer_for(poses, scans, cfg.model_copy(update={"submap_line_of_sight": True}))
     extra = sorted(set(sight.submap_keys(match, eligible)) - seq)
