@@ -140,9 +140,8 @@ backend:
     submap_cell: 1.0           # m; 2 keyframes apart at min_distance 0.5 m
     submap_max_keyframes: 40   # bounds the submap's cost (~40 x 180 laser points before thinning)
     submap_span: null          # keys from the candidate a spatial submap draws from (null: any time)
-    # true: only keyframes whose scan has a line of sight to the candidate (no room behind a wall). Full Intel
-    # log, radius 10 m: keyframe ATE 0.232 -> 0.287 m (600 s prefix 0.234 -> 0.120 m); 6 m: 0.152 -> 0.153 m
-    # (600 s 0.104 -> 0.132 m). Not worth its cost at the radius used (docs/carmen.md).
+    # true: only keyframes whose scan has a line of sight to the candidate (no room behind a wall). Mixed on the
+    # full Intel log at 6 m without a span (full 0.287 -> 0.153 m, 600 s prefix 0.100 -> 0.132 m; docs/carmen.md)
     submap_line_of_sight: false
     min_points: 40
     # Verification: point-to-line ICP from 3 x 3 starts (yaw +-0.3 rad, +-1 m along the guess's x).

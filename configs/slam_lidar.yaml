@@ -86,17 +86,17 @@ backend:
     max_descriptor_distance: 0.35   # cosine distance; Kim & Kim use 0.13-0.15 on dense lidar
     submap_keyframes: 6        # neighbours each side in a submap (~1.5 m of corridor each way)
     # Submap a candidate is verified against: "sequence" = the candidate and submap_keyframes neighbours each
-    # side; "space" = also the keyframes of any time (eligible for the query) within submap_radius of it, one per
-    # submap_cell cell and heading quadrant, at most submap_max_keyframes nearest first, so a place revisited the
-    # other way meets the scans that looked at it from further along (docs/carmen.md "The full Intel log").
-    submap: sequence
-    submap_radius: 8.0         # m; about the far side of a corridor junction (engineering choice)
+    # side; "space" = also the keyframes (eligible for the query) within submap_radius of it, one per submap_cell
+    # cell and heading quadrant, at most submap_max_keyframes nearest first, only from submap_span keys around
+    # the candidate (null: any time), so a place revisited the other way meets the scans that looked at it.
+    submap: space              # LIDAR: full Intel log keyframe ATE 1.08 -> 0.150 m, 2,100 s prefix 0.245 -> 0.114 m,
+                               # 600 s 0.105 -> 0.099 m (docs/carmen.md "Loops on reversed revisits")
+    submap_radius: 6.0         # LIDAR: m; 4-6 m measured safe; 8-10 m mixes passes not yet tied by loops
     submap_cell: 1.0           # m; 2 keyframes apart at min_distance 0.5 m
     submap_max_keyframes: 40   # bounds the submap's cost (~40 x 180 laser points before thinning)
-    submap_span: null          # keys from the candidate a spatial submap draws from (null: any time)
-    # true: only keyframes whose scan has a line of sight to the candidate (no room behind a wall). Full Intel
-    # log, radius 10 m: keyframe ATE 0.232 -> 0.287 m (600 s prefix 0.234 -> 0.120 m); 6 m: 0.152 -> 0.153 m
-    # (600 s 0.104 -> 0.132 m). Not worth its cost at the radius used (docs/carmen.md).
+    submap_span: 40            # LIDAR: keys (~20 m of path) around the candidate: its own pass (radius 8 m: 2.31 -> 0.17 m)
+    # true: only keyframes whose scan has a line of sight to the candidate (no room behind a wall). Mixed on the
+    # full Intel log at 6 m without a span (full 0.287 -> 0.153 m, 600 s prefix 0.100 -> 0.132 m; docs/carmen.md)
     submap_line_of_sight: false
     min_points: 40
     # Verification: point-to-line ICP from 3 x 3 starts (yaw +-0.3 rad, +-1 m along the guess's x).
