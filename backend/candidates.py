@@ -200,3 +200,90 @@ class FrameRecord:
     odom: np.ndarray | None
     candidate: int
     latency: dict[str, float]
+
+
+class FrameTable:
+    """The merged frames of a run as growable columns (memory per frame: 8 + 24 + 8 bytes and 4 per
+    stage, instead of a record and a dict): time (s), odometry pose in ``odom`` (NaN row = None),
+    candidate index, and stage wall times (ms, float32; a stage's column is added on first use).
+    Indexing or iterating yields :class:`FrameRecord` copies (``latency`` a fresh dict)."""
+
+    def __init__(self, stages: tuple[str, ...] = (), capacity: int = 1024) -> None:
+        self.stages: dict[str, int] = {s: i for i, s in enumerate(stages)}
+        self._n = 0
+        self._t = np.zeros(capacity)
+        self._odom = np.zeros((capacity, 3))
+        self._cand = np.zeros(capacity, dtype=np.int64)
+        self._ms = np.zeros((capacity, len(stages)), dtype=np.float32)
+
+    @classmethod
+    def of(cls, frames, stages: tuple[str, ...] = ()) -> FrameTable:
+        """A table of ``frames`` (FrameRecords or another table)."""
+        out = cls(stages, max(len(frames), 1))
+        for f in frames:
+            out.append(f)
+        return out
+
+    def __len__(self) -> int:
+        return self._n
+
+    def append(self, rec: FrameRecord) -> int:
+        """Add a frame; its row index."""
+        if self._n == len(self._t):
+            grow = len(self._t)
+            self._t, self._cand = np.concatenate([self._t, np.zeros(grow)]), np.concatenate([self._cand, np.zeros(grow, np.int64)])
+            self._odom = np.concatenate([self._odom, np.zeros((grow, 3))])
+            self._ms = np.concatenate([self._ms, np.zeros((grow, self._ms.shape[1]), np.float32)])
+        i = self._n
+        self._n += 1
+        self._t[i], self._cand[i] = rec.t, rec.candidate
+        self._odom[i] = rec.odom if rec.odom is not None else np.nan
+        self._ms[i] = 0.0
+        for stage, ms in rec.latency.items():
+            self.add_ms(i, stage, ms)
+        return i
+
+    def add_ms(self, row: int, stage: str, ms: float) -> None:
+        """Add ``ms`` (wall ms) to ``stage`` of frame ``row``."""
+        col = self.stages.get(stage)
+        if col is None:
+            col = self.stages[stage] = len(self.stages)
+            self._ms = np.concatenate([self._ms, np.zeros((len(self._ms), 1), np.float32)], axis=1)
+        self._ms[row, col] += ms
+
+    def last_of(self, candidate: int) -> int | None:
+        """Row of the last frame that went into ``candidate``, or None."""
+        rows = np.flatnonzero(self._cand[: self._n] == candidate)
+        return int(rows[-1]) if rows.size else None
+
+    @property
+    def t(self) -> np.ndarray:
+        return self._t[: self._n]
+
+    @property
+    def odom(self) -> np.ndarray:
+        """(N, 3) odometry poses, NaN rows where there was none."""
+        return self._odom[: self._n]
+
+    def latency_ms(self, stage: str) -> np.ndarray:
+        """Wall ms of ``stage`` per frame (float64; zeros for a stage never booked)."""
+        col = self.stages.get(stage)
+        return self._ms[: self._n, col].astype(np.float64) if col is not None else np.zeros(self._n)
+
+    def nbytes(self) -> int:
+        return self._t.nbytes + self._odom.nbytes + self._cand.nbytes + self._ms.nbytes
+
+    def _record(self, i: int) -> FrameRecord:
+        odom = None if np.isnan(self._odom[i, 0]) else self._odom[i].copy()
+        return FrameRecord(float(self._t[i]), odom, int(self._cand[i]),
+                           {s: float(self._ms[i, c]) for s, c in self.stages.items()})
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self._record(i) for i in range(*index.indices(self._n))]
+        if not -self._n <= index < self._n:
+            raise IndexError(index)
+        return self._record(index % self._n)
+
+    def __iter__(self):
+        return (self._record(i) for i in range(self._n))

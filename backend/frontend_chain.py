@@ -20,7 +20,7 @@ from collections import Counter
 import numpy as np
 
 from mmwave_slam.backend.calibration import WheelCalibration
-from mmwave_slam.backend.candidates import Candidate, FrameRecord, PoseOdometry, PoseOdometryConfig, laser_to_scan
+from mmwave_slam.backend.candidates import Candidate, FrameRecord, FrameTable, PoseOdometry, PoseOdometryConfig, laser_to_scan
 from mmwave_slam.backend.config import KinematicsConfig
 from mmwave_slam.backend.kinematics import WheelOdometry
 from mmwave_slam.configs.robot import Robot
@@ -56,7 +56,7 @@ class FrontendChain:
         self.lasers = {s.name: (s.mount.matrix(), s.range_window) for s in robot.lasers}
         self.resolutions = radar_resolutions(robot, config.doppler) if robot.radars else np.zeros(0)
         self.candidates: list[Candidate] = []
-        self.frames: list[FrameRecord] = []
+        self.frames = FrameTable(FRONTEND_STAGES)
         self.counts: Counter = Counter()      # events used, Doppler outcomes, upsampler totals
         self.drops: Counter = Counter()       # events / frames / candidates not used, by reason
         self._merge_ms = 0.0
@@ -99,7 +99,7 @@ class FrontendChain:
         out = self._frames(self.merger.flush() if self.merger is not None else [])
         last = self.accumulator.flush()
         if last is not None:
-            out += self._candidate(last, self.frames[-1] if self.frames else None)
+            out += self._candidate(last, len(self.frames) - 1 if len(self.frames) else None)
         return out
 
     def dropped(self) -> dict[str, int]:
@@ -134,11 +134,10 @@ class FrontendChain:
                 odom = self.odometry.pose(scan.t)
             except ValueError:
                 odom = None
-            rec = FrameRecord(scan.t, odom, len(self.candidates), lat)
-            self.frames.append(rec)
+            row = self.frames.append(FrameRecord(scan.t, odom, len(self.candidates), lat))
             closed = self.accumulator.add(scan)
             if closed is not None:
-                out += self._candidate(closed, rec)
+                out += self._candidate(closed, row)
         return out
 
     def _doppler(self, scan: MergedScan) -> MergedScan:
@@ -164,7 +163,7 @@ class FrontendChain:
         wheel_cov = inc_cov[np.ix_([0, 2], [0, 2])] / period ** 2
         self.calibration.update_velocity(wheel, wheel_cov, params[:2], cov[:2, :2], t)
 
-    def _candidate(self, scan: MergedScan, frame: FrameRecord | None) -> list[Candidate]:
+    def _candidate(self, scan: MergedScan, frame: int | None) -> list[Candidate]:
         try:
             odom = self.odometry.pose(scan.t)
             prev = self.candidates[-1] if self.candidates else None
@@ -178,7 +177,7 @@ class FrontendChain:
         step = self.icp.register(scan, delta, cov)
         self.calibration.update(raw, raw_cov, step, scan.t)
         if frame is not None:
-            frame.latency["icp"] += (time.perf_counter() - start) * 1e3
+            self.frames.add_ms(frame, "icp", (time.perf_counter() - start) * 1e3)
         if step is not None:
             self.counts[f"icp_{'accepted' if step.ok else step.reason}"] += 1
         cand = Candidate(len(self.candidates), scan.t, odom, scan,

@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 from pydantic import Field
 
-from mmwave_slam.backend.candidates import Candidate, PoseOdometryConfig, chain_steps
+from mmwave_slam.backend.candidates import Candidate, FrameTable, PoseOdometryConfig, chain_steps
 from mmwave_slam.backend.config import BackendConfig
 from mmwave_slam.backend.frontend_chain import FRONTEND_STAGES, FrontendChain
 from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph, as_array
@@ -294,7 +294,7 @@ class SlamPipeline:
     def replay(self, candidates: list[Candidate], frames: list) -> list[KeyframeUpdate]:
         """Feed candidates computed by an earlier run (``reoptimize``) instead of events; ``frames``
         (FrameRecord list) replace the frame records (frontend latencies kept, graph/loop re-measured)."""
-        self.frontend.frames = list(frames)
+        self.frontend.frames = FrameTable.of(frames, FRONTEND_STAGES)
         self.frontend.candidates = list(candidates)
         return self._candidates(list(candidates)) + self._join()
 
@@ -326,7 +326,7 @@ class SlamPipeline:
 
     def latency(self) -> dict[str, dict[str, float]]:
         """Per-stage wall time per merged frame (ms): p50, p95, p99, max, mean; plus "total"."""
-        rows = {s: np.array([f.latency.get(s, 0.0) for f in self.frontend.frames]) for s in STAGES}
+        rows = {s: self.frontend.frames.latency_ms(s) for s in STAGES}
         if rows[STAGES[0]].size:
             rows["total"] = sum(rows[s] for s in STAGES)
         out = {}
@@ -399,15 +399,15 @@ class SlamPipeline:
         upd = self.backend.update(item, cand)
         return upd, (self.backend.poses() if snapshot else None)
 
-    def _frame_of(self, cand: Candidate):
-        return next((f for f in reversed(self.frontend.frames) if f.candidate == cand.index), None)
+    def _frame_of(self, cand: Candidate) -> int | None:
+        """Row (in ``frontend.frames``) of the last frame of ``cand``, or None."""
+        return self.frontend.frames.last_of(cand.index)
 
-    @staticmethod
-    def _book(frame, ms: dict[str, float]) -> None:
-        """Add wall time (ms) spent on the frame path to the frame's per-stage latency."""
+    def _book(self, frame: int | None, ms: dict[str, float]) -> None:
+        """Add wall time (ms) spent on the frame path to the per-stage latency of frame row ``frame``."""
         if frame is not None:
             for stage, v in ms.items():
-                frame.latency[stage] = frame.latency.get(stage, 0.0) + v
+                self.frontend.frames.add_ms(frame, stage, v)
 
     def _apply(self, upd: KeyframeUpdate, poses: dict[int, np.ndarray] | None = None) -> list[KeyframeUpdate]:
         """Record a finished keyframe update and notify the listeners (``poses``: the graph's poses

@@ -50,8 +50,8 @@ def laser_scans(log: Log, robot: Robot, dropped: dict[str, int],
                 slam_config: str | Path | None = None) -> Iterator[Scan]:
     """Scans of a laser log with the odometry at each scan time: the log's odometry poses
     (interpolated), else wheel dead reckoning from its wheel speeds."""
-    odo = [e for e in log.event_list if isinstance(e, OdometryPose)]
-    wheels = [e for e in log.event_list if isinstance(e, WheelSpeeds)]
+    odo = [e for e in log.events((OdometryPose,))]     # a first pass over the odometry topics only
+    wheels = [e for e in log.events((WheelSpeeds,))] if len(odo) < 2 else []
     if len(odo) < 2 and len(wheels) < 2:
         raise LogError(f"{log.path}: needs odometry poses or wheel speeds for the baseline")
     if len(odo) >= 2:
@@ -65,9 +65,7 @@ def laser_scans(log: Log, robot: Robot, dropped: dict[str, int],
         for w in wheels:
             wheel_odo.add(w)
     mounts = {s.name: (s.mount.x, s.mount.y, s.mount.yaw) for s in robot.lasers}
-    for e in log.event_list:
-        if not isinstance(e, LaserScan):
-            continue
+    for e in log.events((LaserScan,)):   # then the scans, streamed
         if e.sensor not in mounts:
             dropped["unknown_sensor"] = dropped.get("unknown_sensor", 0) + 1
             continue
@@ -115,7 +113,7 @@ def _ground_truth(log: Log, ground_truth: str | Path | None) -> tuple[np.ndarray
 
         t, x, y, th = carmen.read_gfs_poses(path)
         return t + float(log.metadata.get("ipc_minus_logger_s", 0.0)), np.column_stack([x, y, th])
-    gt = [e for e in log.event_list if isinstance(e, GroundTruthPose)]
+    gt = list(log.events((GroundTruthPose,)))
     if not gt:
         return None
     return np.array([e.t for e in gt]), np.array([(e.x, e.y, e.yaw) for e in gt])
@@ -123,7 +121,7 @@ def _ground_truth(log: Log, ground_truth: str | Path | None) -> tuple[np.ndarray
 
 def uses_laser(log: Log) -> bool:
     """Whether the baseline maps this log with its laser scans (else with its merged radar scans)."""
-    return bool(log.robot is not None and log.robot.lasers) and any(isinstance(e, LaserScan) for e in log.event_list)
+    return bool(log.robot is not None and log.robot.lasers) and log.has_events(LaserScan)
 
 
 def gmapping_labels(occupancy: np.ndarray, occ_thresh: float) -> np.ndarray:
@@ -157,7 +155,7 @@ def run_baseline(log: Log, config: BaselineConfig, out: str | Path, particles: i
     has_laser = uses_laser(log)
     if has_laser:
         scans = laser_scans(log, robot, dropped, slam_config)
-    elif any(isinstance(e, RadarFrame) for e in log.event_list):
+    elif log.has_events(RadarFrame):
         scans = radar_scans(log, robot, config, dropped, slam_config)
     else:
         raise LogError(f"{log.path}: no laser scans or radar frames to map with")

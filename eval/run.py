@@ -90,13 +90,14 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
     if viz is not None:
         viz.attach(pipe, smap)
     scan_sensor = _scan_sensor(log)
-    gt, scan_t, n, t_end = [], [], 0, log.start_s
-    stop = log.start_s + max_duration if max_duration is not None else np.inf
-    events = log.event_list
+    gt, scan_t, n, t0, t_end, cut = [], [], 0, None, 0.0, False
     start, cpu_start = time.perf_counter(), time.process_time()
-    bar = _bar(len(events), progress)
-    for event in events:
-        if event.t > stop:
+    bar = _bar(log.total if log.in_memory is None else len(log.in_memory), progress)
+    for event in log.events():   # streamed: a bag's events are decoded as they are consumed
+        if t0 is None:
+            t0 = event.t
+        if max_duration is not None and event.t > t0 + max_duration:
+            cut = True
             break
         n += 1
         t_end = event.t
@@ -113,8 +114,8 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
     if bar is not None:
         bar.close()
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
-    frames_t = np.array([f.t for f in pipe.frontend.frames]) if scan_sensor is None else np.array(scan_t)
-    ctx = RunContext(str(log_path), log.format, log.robot, cfg, dict(log.metadata), t_end - log.start_s, wall, n,
+    frames_t = pipe.frontend.frames.t.copy() if scan_sensor is None else np.array(scan_t)
+    ctx = RunContext(str(log_path), log.format, log.robot, cfg, dict(log.metadata), t_end - (t0 or 0.0), wall, n,
                      frames_t, _odom_at(pipe, frames_t), damage=str(log.damage) if log.damage else None,
                      log_warnings=list(log.warnings), cpu_s=cpu)
     if gt:
@@ -122,7 +123,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
         ctx.gt_t, ctx.gt = arr[:, 0], arr[:, 1:]
     elif reference is not None:
         ctx.gt_t, ctx.gt = read_reference(reference, float(log.metadata.get("ipc_minus_logger_s", 0.0)))
-    if max_duration is not None and n < len(events):
+    if cut:
         ctx.metadata["prefix_of_log_s"] = float(max_duration)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -143,7 +144,7 @@ def write_online_outputs(pipe: SlamPipeline, smap: SlamMap, robot: Robot, cfg: S
     """Finish an online pipeline (the ``live`` runner's sink) and write the outputs of the contract
     for it into ``out``, as ``run`` does for a log; returns the metrics."""
     pipe.finish()
-    frames_t = np.array([f.t for f in pipe.frontend.frames])
+    frames_t = pipe.frontend.frames.t.copy()
     ctx = RunContext(source, "live", robot, cfg, {"source": "live"}, duration_s, wall_s, pipe.events,
                      frames_t, _odom_at(pipe, frames_t))
     out = Path(out)
@@ -170,8 +171,7 @@ def write_outputs(pipe: SlamPipeline, smap: SlamMap, ctx: RunContext, out: Path)
     poses = pipe.final_poses or {}
     keys, kf_t, kf, kf_odom, mismatch = keyframe_arrays(pipe, poses)
     scans_t, scans = attach_to_keyframes(ctx.scan_t, ctx.scan_odom, kf_t, kf, kf_odom)
-    odo_t, odo = _valid(np.array([f.t for f in pipe.frontend.frames]),
-                        np.array([f.odom if f.odom is not None else np.full(3, np.nan) for f in pipe.frontend.frames]))
+    odo_t, odo = _valid(pipe.frontend.frames.t.copy(), pipe.frontend.frames.odom.copy())
     icp_t, icp = icp_trajectory(pipe.frontend.candidates, ctx.config.frontend.icp.fuse_with_wheels)
     written = []
     for name, t, p in (("trajectory", kf_t, kf), ("trajectory_scans", scans_t, scans), ("odometry", odo_t, odo),
@@ -378,7 +378,7 @@ def _graph_failures(pipe: SlamPipeline, mismatch: dict) -> dict:
 def amortized_latency(pipe: SlamPipeline, window: int) -> dict:
     """Total latency per merged frame (ms) averaged over consecutive windows of ``window`` frames
     (the keyframe work spread over the frames of its candidate): p50 / p99 / max of the window means."""
-    ms = np.array([sum(f.latency.get(s, 0.0) for s in STAGES) for f in pipe.frontend.frames])
+    ms = sum(pipe.frontend.frames.latency_ms(s) for s in STAGES) if len(pipe.frontend.frames) else np.zeros(0)
     n = len(ms) // window
     if n == 0:
         return {"windows": 0, "window_frames": window}

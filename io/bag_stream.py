@@ -289,3 +289,63 @@ def stream_rosbag1(path: str | Path) -> Iterator[RawMessage]:
             yield from chunk(header, body, offset, cut=True)
     if not seen_index[0]:
         raise StreamEnd("bag ends without its index (recording was not closed)")
+
+
+# --- MCAP summary (index facts without reading the data) --------------------------------------
+
+@dataclass(frozen=True)
+class McapSummary:
+    """The Statistics of an MCAP file's summary section: message count, log time span (ns),
+    messages and message type per topic."""
+
+    total: int
+    start_ns: int
+    end_ns: int
+    counts: dict[str, int]
+    types: dict[str, str]
+
+
+def mcap_summary(path: str | Path) -> McapSummary | None:
+    """The summary of a closed MCAP file (footer -> summary section -> Statistics record), or None
+    when the file has no intact footer, summary or Statistics (cut, still open, corrupt)."""
+    with Path(path).open("rb") as fh:
+        size = fh.seek(0, 2)
+        if size < 8 + 37:
+            return None
+        fh.seek(size - 37)
+        tail = fh.read(37)
+        if tail[29:] != MCAP_MAGIC or tail[0] != 0x02 or int.from_bytes(tail[1:9], "little") != 20:
+            return None
+        start = int.from_bytes(tail[9:17], "little")
+        if not 8 <= start < size - 37:
+            return None
+        fh.seek(start)
+        data = memoryview(fh.read(size - 37 - start))
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+    stats, pos = None, 0
+    try:
+        while pos + 9 <= len(data):
+            op, length = data[pos], int.from_bytes(data[pos + 1: pos + 9], "little")
+            body = data[pos + 9: pos + 9 + length]
+            if len(body) != length:
+                return None
+            if op in (0x03, 0x04):
+                _mcap_record(op, body, start + pos + 9, schemas, channels)
+            elif op == 0x0B:
+                stats = _Buf(body, start + pos + 9)
+            pos += 9 + length
+        if stats is None:
+            return None
+        total = stats.u64()
+        stats.u16(), stats.u32(), stats.u32(), stats.u32(), stats.u32()  # schema .. chunk counts
+        t0, t1 = stats.u64(), stats.u64()
+        per = _Buf(stats.take(stats.u32()), 0)
+        counts: dict[str, int] = {}
+        while per.pos < len(per.data):
+            cid, n = per.u16(), per.u64()
+            if cid in channels:
+                counts[channels[cid][0]] = counts.get(channels[cid][0], 0) + n
+    except StreamDamage:
+        return None
+    return McapSummary(total, t0, t1, counts, {topic: typ for topic, typ in channels.values()})

@@ -6,8 +6,9 @@ and radians, REP-103 (x forward, y left, yaw counter-clockwise).
 
 from __future__ import annotations
 
+import heapq
 from dataclasses import dataclass, field
-from typing import Iterable, Iterator, Union
+from typing import Callable, Iterable, Iterator, Union
 
 import numpy as np
 
@@ -96,3 +97,23 @@ def time_ordered(events: Iterable[Event]) -> Iterator[Event]:
             raise ValueError(f"time went backwards: {event.t:.6f} s after {last:.6f} s ({type(event).__name__})")
         last = event.t
         yield event
+
+
+def reorder(events: Iterable[Event], window_s: float, late: Callable[[Event], None]) -> Iterator[Event]:
+    """Events sorted by time (s) through a bounded buffer: an event is held until one ``window_s``
+    newer has arrived. The output is the stable sort by ``t`` of the input (ties keep arrival order)
+    as long as nothing arrives more than ``window_s`` late; such an event would break the order, so
+    it is passed to ``late`` (to be counted) and dropped. Nothing is retained after it is yielded."""
+    heap: list[tuple[float, int, Event]] = []
+    newest, emitted = -np.inf, -np.inf
+    for seq, event in enumerate(events):
+        if event.t < emitted:
+            late(event)
+            continue
+        heapq.heappush(heap, (event.t, seq, event))
+        newest = max(newest, event.t)
+        while heap[0][0] < newest - window_s:
+            emitted, _, out = heapq.heappop(heap)
+            yield out
+    while heap:
+        yield heapq.heappop(heap)[2]

@@ -61,7 +61,7 @@ def test_log_without_scans_is_a_clear_error(tmp_path):
     from mmwave_slam.io.logs import Log, LogError
 
     log = Log(path=Path("x"), format="sim", robot=load_robot("thesis_3radar"),
-              event_list=[WheelSpeeds(0.1 * k, 1.0, 1.0) for k in range(10)])
+              in_memory=[WheelSpeeds(0.1 * k, 1.0, 1.0) for k in range(10)])
     with pytest.raises(LogError, match="no laser scans or radar frames"):
         run_baseline(log, load_baseline_config(), tmp_path, particles=2, progress=False)
 
@@ -84,7 +84,7 @@ def lab_lidar_log():
     sim = simulate(load_world("lab_room"), robot, 30.0, seed=1, config=sim_cfg, lidar=True, progress=False)
     laser = Laser(name=sim_cfg.lidar.name, mount=Pose3(z=sim_cfg.lidar.mount.z), range_window=(0.12, 8.0), fov=6.2832)
     return Log(path=Path("lab_lidar"), format="sim", robot=robot.model_copy(update={"lasers": [laser]}),
-               event_list=list(sim.events))
+               in_memory=list(sim.events))
 
 
 def test_tuned_lidar_profile_beats_dead_reckoning_on_a_short_lab_run(lab_lidar_log, tmp_path):
