@@ -26,15 +26,19 @@ class PlaceMatch:
 
 
 def scan_context(xy: np.ndarray, rings: int, sectors: int, max_radius: float) -> np.ndarray:
-    """(rings, sectors) descriptor of planar points ``xy`` (N, 2; m, scan frame); points beyond
-    ``max_radius`` are ignored. Sector 0 starts at yaw -pi and sectors run CCW."""
+    """(rings, sectors) descriptor of planar points ``xy`` (N, 2; m, scan frame): log(1 + points
+    per cell); points beyond ``max_radius`` are ignored. Sector 0 starts at yaw -pi, sectors run CCW."""
+    return np.log1p(scan_counts(xy, rings, sectors, max_radius).astype(np.float64))
+
+
+def scan_counts(xy: np.ndarray, rings: int, sectors: int, max_radius: float) -> np.ndarray:
+    """Points per (ring, sector) cell of :func:`scan_context` (int64)."""
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     r = np.hypot(xy[:, 0], xy[:, 1])
     keep = np.isfinite(r) & (r < max_radius)
     ring = (r[keep] / max_radius * rings).astype(int)
     sector = ((np.arctan2(xy[keep, 1], xy[keep, 0]) + np.pi) / (2 * np.pi) * sectors).astype(int) % sectors
-    counts = np.bincount(ring * sectors + sector, minlength=rings * sectors).reshape(rings, sectors)
-    return np.log1p(counts.astype(np.float64))
+    return np.bincount(ring * sectors + sector, minlength=rings * sectors).reshape(rings, sectors)
 
 
 def ring_key(desc: np.ndarray) -> np.ndarray:
@@ -67,7 +71,9 @@ def shifted_distance(query: np.ndarray, entries: np.ndarray) -> tuple[np.ndarray
 
 
 class PlaceDatabase:
-    """Scan contexts of past keyframes, searched by ring key then by shifted distance."""
+    """Scan contexts of past keyframes, searched by ring key then by shifted distance. A keyframe's
+    descriptor is kept as its cell counts (uint16, 2 bytes a cell instead of 8; uint32 if a cell
+    ever holds more): the float64 descriptor is re-made from them at a query, bit for bit."""
 
     def __init__(self, rings: int, sectors: int, max_radius: float):
         if rings < 2 or sectors < 4 or not max_radius > 0:
@@ -87,9 +93,10 @@ class PlaceDatabase:
 
     def add(self, key: int, xy: np.ndarray) -> np.ndarray:
         """Store the descriptor of keyframe ``key`` built from points ``xy`` (its frame); returns it."""
-        desc = self.describe(xy)
+        counts = scan_counts(xy, self.rings, self.sectors, self.max_radius)
+        desc = np.log1p(counts.astype(np.float64))
         self._keys.append(int(key))
-        self._desc.append(desc)
+        self._desc.append(counts.astype(np.uint16 if counts.max(initial=0) < 2**16 else np.uint32))
         self._ring.append(ring_key(desc))
         return desc
 
@@ -110,7 +117,8 @@ class PlaceDatabase:
         cand = np.flatnonzero(mask)
         ring_dist = np.linalg.norm(np.asarray(self._ring)[cand] - ring_key(desc), axis=1)
         cand = cand[np.argsort(ring_dist, kind="stable")[:prefilter]]
-        dist, shift = shifted_distance(desc, np.asarray(self._desc)[cand])
+        entries = np.log1p(np.stack([self._desc[i] for i in cand]).astype(np.float64))
+        dist, shift = shifted_distance(desc, entries)
         order = np.argsort(dist, kind="stable")
         return [PlaceMatch(int(keys[cand[i]]), float(dist[i]), float(shift[i] * 2 * np.pi / self.sectors))
                 for i in order[:limit] if dist[i] <= max_distance]

@@ -14,8 +14,10 @@ quarter and per 5-minute window of data time:
 * ATE RMSE (m) of the keyframes in the window, both the final (batch) poses and the online poses
   (iSAM2 estimate right after each keyframe), after one SE(2) alignment of the whole run.
 
-Memory composition at the end (bytes of numpy arrays held by the simulated events, the keyframe /
-candidate scans, the frame records) is reported so a growth can be attributed. Wall times depend on
+The command line simulates in a spawned child process into ``DIR/long_run.mcap`` and streams that
+recording back (``open_log(...).events()``), so the RSS columns are the pipeline's own memory.
+Memory composition at the end (bytes of numpy arrays held by the simulated events - 0 when streamed -,
+the keyframe / candidate scans, the frame records) is reported so a growth can be attributed. Wall times depend on
 the machine's load; the process CPU time is reported beside the wall time.
 """
 
@@ -36,6 +38,7 @@ from mmwave_slam.configs.robot import Robot, load_robot
 from mmwave_slam.eval import trajectory as tr
 from mmwave_slam.eval.slam_config import SlamConfig, load_slam_config
 from mmwave_slam.io.events import GroundTruthPose
+from mmwave_slam.io.logs import Log, open_log
 from mmwave_slam.mapping.slam_map import SlamMap
 from mmwave_slam.sim.config import load_sim_config
 from mmwave_slam.sim.simulator import SimulatedRun, simulate
@@ -56,6 +59,40 @@ def simulate_long(minutes: float, seed: int, world: str = "thesis_corridor",
     sc = load_sim_config()
     sc = sc.model_copy(update={"motion": sc.motion.model_copy(update={"at_route_end": "repeat"})})
     return simulate(load_world(world), rob, minutes * 60.0, seed=seed, config=sc)
+
+
+def simulate_to_bag(minutes: float, seed: int, path: str | Path) -> Path:
+    """:func:`simulate_long` in a child process (spawned, so this process never holds the simulated
+    events) written to the MCAP ``path``; returns the path. Raises ValueError for bad input."""
+    import multiprocessing
+
+    if not np.isfinite(minutes) or minutes <= 0:
+        raise ValueError(f"minutes must be a positive number, got {minutes}")
+    proc = multiprocessing.get_context("spawn").Process(target=_write_sim, args=(minutes, seed, str(path)))
+    proc.start()
+    proc.join()
+    if proc.exitcode != 0:
+        raise OSError(f"simulation process failed (exit code {proc.exitcode})")
+    return Path(path)
+
+
+def _write_sim(minutes: float, seed: int, path: str) -> None:
+    from mmwave_slam.io.bags import write_bag
+
+    run = simulate_long(minutes, seed)
+    write_bag(path, run.events, run.robot_name, {"world": run.world_name, "seed": run.seed,
+                                                 "duration_s": run.duration_s, "source": "simulator",
+                                                 "route_at_end": run.config.motion.at_route_end})
+
+
+def _facts(run: SimulatedRun | Log) -> dict:
+    """World, robot, seed, duration (s), route mode of a simulated run or of its recording."""
+    if isinstance(run, SimulatedRun):
+        return {"world": run.world_name, "robot": run.robot_name, "seed": run.seed, "duration_s": run.duration_s,
+                "route_at_end": run.config.motion.at_route_end}
+    m = run.metadata
+    return {"world": m.get("world"), "robot": run.robot_name, "seed": m.get("seed"),
+            "duration_s": float(m.get("duration_s", run.duration_s)), "route_at_end": m.get("route_at_end")}
 
 
 def _stats(ms) -> dict:
@@ -95,11 +132,13 @@ def array_bytes(objs, depth: int = 3, seen: set | None = None) -> int:
     return total
 
 
-def run_long(run: SimulatedRun, config: SlamConfig | None = None, window_s: float = WINDOW_S,
+def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s: float = WINDOW_S,
              quarters: int = QUARTERS, robot: Robot | None = None) -> dict:
-    """Run the graph pipeline over ``run`` and return the report dict (see the module doc)."""
+    """Run the graph pipeline over ``run`` (a simulated run in memory, or its recording opened with
+    ``open_log``: streamed) and return the report dict (see the module doc)."""
     cfg = config or load_slam_config()
-    rob = robot or load_robot(run.robot_name)
+    facts = _facts(run)
+    rob = robot or load_robot(facts["robot"])
     from mmwave_slam.backend.pipeline import SlamPipeline
 
     pipe = SlamPipeline(rob, cfg, np.random.default_rng(cfg.pipeline.seed))
@@ -107,14 +146,16 @@ def run_long(run: SimulatedRun, config: SlamConfig | None = None, window_s: floa
     graph = pipe.backend.graph
     upd_index: list[int] = []      # len(graph.update_seconds) after each keyframe's add
     pipe.on_keyframe.append(lambda u: upd_index.append(len(graph.update_seconds)))
-    dur = run.duration_s
+    dur = facts["duration_s"]
     edges = {"quarter": np.linspace(0.0, dur, quarters + 1)[1:],
              "window": np.append(np.arange(window_s, dur - 1e-9, window_s), dur)}
     marks = {k: [] for k in edges}           # (rss, peak) at each edge crossing
     rss_start = _rss_mib()
     gt = []
     wall0, cpu0 = time.perf_counter(), time.process_time()
-    for ev in run.events:
+    n_events = 0
+    for ev in run.events if isinstance(run, SimulatedRun) else run.events():
+        n_events += 1
         for k, e in edges.items():
             while len(marks[k]) < len(e) and ev.t >= e[len(marks[k])]:
                 marks[k].append((_rss_mib(), _peak_mib()))
@@ -143,8 +184,7 @@ def run_long(run: SimulatedRun, config: SlamConfig | None = None, window_s: floa
         rows[k] = [_row(a, b, upd_t, upd_ms, kf_t, graph_ms, loop_ms, loop_t, err_t, err_final, err_online, m)
                    for a, b, m in zip(lo, hi, marks[k])]
         rows[k][-1]["t1_s"] = float(e[-1])
-    return {"world": run.world_name, "robot": run.robot_name, "seed": run.seed, "duration_s": dur,
-            "route_at_end": run.config.motion.at_route_end, "events": len(run.events),
+    return {**facts, "streamed": not isinstance(run, SimulatedRun), "events": n_events,
             "pipeline_wall_s": wall, "pipeline_cpu_s": cpu, "real_time_factor": dur / wall,
             "real_time_factor_cpu": dur / cpu if cpu > 0 else None,
             "keyframes": len(pipe.updates), "isam_updates": int(upd_ms.size),
@@ -152,7 +192,7 @@ def run_long(run: SimulatedRun, config: SlamConfig | None = None, window_s: floa
             "loop_ms_per_keyframe": _stats(loop_ms), "loops": pipe.backend.loop_counts(),
             "ate_rmse_final_m": _rmse(err_final), "ate_rmse_online_m": _rmse(err_online),
             "rss_mib_pipeline_start": rss_start, "rss_mib_end": _rss_mib(), "peak_rss_mib": _peak_mib(),
-            "memory_mib": _composition(run, pipe, smap), "dropped": pipe.dropped(), "errors": len(pipe.errors),
+            "memory_mib": _composition(run, pipe, smap, n_events), "dropped": pipe.dropped(), "errors": len(pipe.errors),
             "quarters": rows["quarter"], "windows": rows["window"]}
 
 
@@ -189,20 +229,21 @@ def _row(a, b, upd_t, upd_ms, kf_t, graph_ms, loop_ms, loop_t, err_t, err_f, err
             "rss_mib": mark[0], "peak_rss_mib": mark[1]}
 
 
-def _composition(run: SimulatedRun, pipe, smap: SlamMap) -> dict:
+def _composition(run: SimulatedRun | Log, pipe, smap: SlamMap, n_events: int) -> dict:
     """MiB of numpy arrays held by each long-lived list (each array counted once, in this order);
     the gtsam graph and Python object overhead are not arrays and not in it. ``scan_store_on_disk``:
-    the pipeline's scan file (disk, not RAM)."""
+    the pipeline's scan file (disk, not RAM); ``sim_events`` is 0 for a streamed recording."""
     seen: set = set()
-    return {"sim_events": array_bytes(run.events, seen=seen) / MIB,
+    held = run.events if isinstance(run, SimulatedRun) else []
+    return {"sim_events": array_bytes(held, seen=seen) / MIB,
             "keyframe_scans": array_bytes([u.keyframe for u in pipe.updates], seen=seen) / MIB,
             "candidate_scans": array_bytes(pipe.frontend.candidates, seen=seen) / MIB,
-            "frame_records": array_bytes(pipe.frontend.frames, seen=seen) / MIB,
+            "frame_records": pipe.frontend.frames.nbytes() / MIB,
             "map_grid": array_bytes([vars(smap.grid)], seen=seen) / MIB,
             "place_descriptors": array_bytes([pipe.backend.loops.places._desc, pipe.backend.loops.places._ring],
                                              seen=seen) / MIB,
             "scan_store_on_disk": pipe.store.nbytes / MIB,
-            "counts": {"events": len(run.events), "keyframes": len(pipe.updates),
+            "counts": {"events": n_events, "keyframes": len(pipe.updates),
                        "candidates": len(pipe.frontend.candidates), "frames": len(pipe.frontend.frames)}}
 
 
@@ -235,15 +276,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         cfg = load_slam_config(args.config)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        run = simulate_long(args.minutes, args.seed)
+        bag = simulate_to_bag(args.minutes, args.seed, out / "long_run.mcap")
         sim_s = time.perf_counter() - t0
     except (ValueError, OSError) as exc:     # ConfigError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    report = {"simulation_wall_s": sim_s, **run_long(run, cfg, args.window)}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    report = {"simulation_wall_s": sim_s, "recording": str(bag), **run_long(open_log(bag), cfg, args.window)}
     (out / "long_run.json").write_text(json.dumps(report, indent=1, default=float))
     print(f"{report['duration_s']:.0f} s {report['world']} / {report['robot']} seed {report['seed']}: "
           f"{report['keyframes']} keyframes, {report['isam_updates']} iSAM2 updates, loops {report['loops']}, "

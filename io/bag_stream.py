@@ -95,37 +95,38 @@ class _Buf:
 
 
 def stream_mcap(path: str | Path) -> Iterator[RawMessage]:
-    """Yield the messages of an MCAP file (ROS 2 profile) in file order; see the module doc."""
-    data = memoryview(Path(path).read_bytes())
-    if bytes(data[:8]) != MCAP_MAGIC:
-        raise ValueError("not an MCAP file (bad magic)")
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str]] = {}  # id -> (topic, msgtype)
-    pos = 8
-    while True:
-        if pos == len(data):
-            raise StreamEnd("file ends without an MCAP footer (recording was not closed)")
-        if pos + 9 > len(data):
-            raise StreamDamage("file cut inside a record header", pos)
-        op = data[pos]
-        length = int.from_bytes(data[pos + 1: pos + 9], "little")
-        body_start = pos + 9
-        if op == 0 or 0x11 <= op < 0x80:
-            raise StreamDamage(f"invalid MCAP record opcode 0x{op:02x}", pos)
-        if body_start + length > len(data):
-            if op == 0x06:  # a cut chunk: recover its complete records when uncompressed
-                yield from _mcap_chunk(data[body_start:], body_start, schemas, channels, cut=True)
-            raise StreamDamage(f"file cut inside a record (opcode 0x{op:02x}, {length} bytes)", pos)
-        body = data[body_start: body_start + length]
-        if op == 0x0F or op == 0x02:  # DataEnd or Footer: every message has been read
-            return
-        if op == 0x06:
-            yield from _mcap_chunk(body, body_start, schemas, channels, cut=False)
-        else:
-            msg = _mcap_record(op, body, body_start, schemas, channels)
-            if msg is not None:
-                yield msg
-        pos = body_start + length
+    """Yield the messages of an MCAP file (ROS 2 profile) in file order; see the module doc. The
+    file is read record by record (memory: one chunk at a time)."""
+    with Path(path).open("rb") as fh:
+        if fh.read(8) != MCAP_MAGIC:
+            raise ValueError("not an MCAP file (bad magic)")
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str]] = {}  # id -> (topic, msgtype)
+        pos = 8
+        while True:
+            head = fh.read(9)
+            if not head:
+                raise StreamEnd("file ends without an MCAP footer (recording was not closed)")
+            if len(head) < 9:
+                raise StreamDamage("file cut inside a record header", pos)
+            op, length = head[0], int.from_bytes(head[1:9], "little")
+            body_start = pos + 9
+            if op == 0 or 0x11 <= op < 0x80:
+                raise StreamDamage(f"invalid MCAP record opcode 0x{op:02x}", pos)
+            if op == 0x0F or op == 0x02:  # DataEnd or Footer: every message has been read
+                return
+            body = memoryview(fh.read(length))
+            if len(body) < length:
+                if op == 0x06:  # a cut chunk: recover its complete records when uncompressed
+                    yield from _mcap_chunk(body, body_start, schemas, channels, cut=True)
+                raise StreamDamage(f"file cut inside a record (opcode 0x{op:02x}, {length} bytes)", pos)
+            if op == 0x06:
+                yield from _mcap_chunk(body, body_start, schemas, channels, cut=False)
+            else:
+                msg = _mcap_record(op, body, body_start, schemas, channels)
+                if msg is not None:
+                    yield msg
+            pos = body_start + length
 
 
 def _mcap_record(op: int, body: memoryview, base: int, schemas: dict[int, str],

@@ -12,7 +12,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from mmwave_slam.io.bags import BagRecorder, write_bag
-from mmwave_slam.io.events import RadarFrame, WheelSpeeds
+from mmwave_slam.io.events import LaserScan, RadarFrame, WheelSpeeds
 from mmwave_slam.io.logs import LogError, LogTruncated, open_log, parse_topic_map
 from mmwave_slam.io.pointcloud2 import PointCloudError, decode_pointcloud2
 from mmwave_slam.io.ros_messages import Builder
@@ -252,3 +252,60 @@ def test_random_damage_never_gives_a_stack_trace(shared_data, tmp_path, seed):
                 pass
         except LogError as exc:
             assert str(exc)
+
+
+# --- streaming -------------------------------------------------------------------------------
+
+def test_reorder_is_the_stable_sort_and_counts_what_is_too_late():
+    from mmwave_slam.io.events import reorder
+
+    rng = np.random.default_rng(7)
+    t = np.round(np.arange(400) * 0.01 + rng.uniform(0, 0.3, 400), 2)   # jitter < the 0.5 s window, ties
+    events = [WheelSpeeds(float(x), float(i), 0.0) for i, x in enumerate(t)]
+    late: list = []
+    got = list(reorder(events, 0.5, late.append))
+    want = sorted(events, key=lambda e: e.t)   # stable: ties keep arrival order
+    assert [e.left for e in got] == [e.left for e in want] and late == []
+    events.insert(300, WheelSpeeds(0.5, -1.0, 0.0))                      # ~2.5 s late
+    got = list(reorder(events, 0.5, late.append))
+    assert [e.left for e in late] == [-1.0] and len(got) == 400
+    assert np.all(np.diff([e.t for e in got]) >= 0)
+
+
+def test_bag_events_stream_without_holding_the_log(tmp_path):
+    """A bag is decoded while consumed: the memory in flight is a small part of the log's events,
+    and each events() call reads the file again (same events, a filtered pass decodes less)."""
+    import tracemalloc
+
+    rng = np.random.default_rng(3)
+    events = []
+    for i in range(400):   # 20 s: 20 Hz radar frames of 2000 points (40 kB each as float32) + wheels
+        events.append(RadarFrame(i * 0.05, "front", rng.normal(size=(2000, 5))))
+        events.append(WheelSpeeds(i * 0.05 + 0.01, 1.0, 1.0))
+    path = write_bag(tmp_path / "big.mcap", events, "thesis_3radar")
+    all_bytes = sum(e.points.astype(np.float32).nbytes for e in events if isinstance(e, RadarFrame))
+    log = open_log(path)
+    assert log.total == len(events) and log.in_memory is None and log.span_s[1] == pytest.approx(19.96)
+    tracemalloc.start()
+    n = 0
+    for e in log.events():
+        n += 1
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert n == len(events) and log.in_memory is None
+    assert peak < 0.35 * all_bytes, (peak, all_bytes)    # measured 0.25: ~1 s of frames (reorder buffer) + a chunk
+    wheels = list(log.events((WheelSpeeds,)))
+    assert [e.t for e in wheels] == [e.t for e in events if isinstance(e, WheelSpeeds)]
+    assert log.has_events(RadarFrame) and not log.has_events(LaserScan)
+
+
+def test_cut_bare_mcap_streams_then_reports_the_damage(tmp_path):
+    events = [WheelSpeeds(i * 0.02, float(i), 0.5) for i in range(2000)]
+    data = write_bag(tmp_path / "w.mcap", events, "thesis_3radar").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    log = open_log(cut)
+    assert log.damage is None and log.total is None   # no summary: found while streaming
+    got, err = _events_until_error(log)
+    assert " of ? messages, up to t=" in str(err) and "cut" in err.reason and log.damage is err
+    assert [e.left for e in got] == [e.left for e in events[: len(got)]] and len(got) > 500
