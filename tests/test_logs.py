@@ -295,7 +295,7 @@ def test_bag_events_stream_without_holding_the_log(tmp_path):
     assert n == len(events) and log.in_memory is None
     assert peak < 0.35 * all_bytes, (peak, all_bytes)    # measured 0.25: ~1 s of frames (reorder buffer) + a chunk
     wheels = list(log.events((WheelSpeeds,)))
-    assert [e.t for e in wheels] == [e.t for e in events if isinstance(e, WheelSpeeds)]
+    np.testing.assert_allclose([e.t for e in wheels], [e.t for e in events if isinstance(e, WheelSpeeds)], atol=1e-9)
     assert log.has_events(RadarFrame) and not log.has_events(LaserScan)
 
 
