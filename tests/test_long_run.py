@@ -55,7 +55,9 @@ def test_memory_composition(report):
     m = report["memory_mib"]
     assert m["counts"]["keyframes"] == report["keyframes"]
     assert m["counts"]["events"] == report["events"]
-    assert m["sim_events"] > 0.1 and m["map_grid"] > 0.1 and m["place_descriptors"] > 0
+    # the CLI streams the recording it simulated in a child process: no simulated events held here
+    assert report["streamed"] and m["sim_events"] == 0 and report["events"] > 60 * 100
+    assert m["map_grid"] > 0.1 and m["place_descriptors"] > 0
     # the scans are on disk, not in RAM (at most the newest keyframe's while it is delivered)
     assert m["scan_store_on_disk"] > 0.5 and m["keyframe_scans"] < 0.05 * m["scan_store_on_disk"]
 
