@@ -61,6 +61,7 @@ class RunContext:
     log_warnings: list = field(default_factory=list)
     reused_frontend: bool = False
     cpu_s: float | None = None      # process CPU time of the processing loop (s), None when not measured
+    read_cpu_s: float | None = None  # of it: the main thread decoding the log (s)
 
 
 def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot | None = None,
@@ -93,7 +94,8 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
     gt, scan_t, n, t0, t_end, cut = [], [], 0, None, 0.0, False
     start, cpu_start = time.perf_counter(), time.process_time()
     bar = _bar(log.total if log.in_memory is None else len(log.in_memory), progress)
-    for event in log.events():   # streamed: a bag's events are decoded as they are consumed
+    events = _TimedIterator(log.events())   # streamed: a bag's events are decoded as they are consumed
+    for event in events:
         if t0 is None:
             t0 = event.t
         if max_duration is not None and event.t > t0 + max_duration:
@@ -114,10 +116,11 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
     if bar is not None:
         bar.close()
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
+    read_cpu = events.cpu_s
     frames_t = pipe.frontend.frames.t.copy() if scan_sensor is None else np.array(scan_t)
     ctx = RunContext(str(log_path), log.format, log.robot, cfg, dict(log.metadata), t_end - (t0 or 0.0), wall, n,
                      frames_t, _odom_at(pipe, frames_t), damage=str(log.damage) if log.damage else None,
-                     log_warnings=list(log.warnings), cpu_s=cpu)
+                     log_warnings=list(log.warnings), cpu_s=cpu - read_cpu, read_cpu_s=read_cpu)
     if gt:
         arr = np.array(gt)
         ctx.gt_t, ctx.gt = arr[:, 0], arr[:, 1:]
@@ -137,6 +140,24 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
         return write_outputs(pipe, smap, ctx, out)
     finally:
         pipe.close()
+
+
+class _TimedIterator:
+    """Wraps an event iterator and sums the CPU time of the calling thread spent inside it (s):
+    decoding the log, kept apart from the pipeline's own CPU in the metrics."""
+
+    def __init__(self, events) -> None:
+        self._it, self.cpu_s = iter(events), 0.0
+
+    def __iter__(self) -> "_TimedIterator":
+        return self
+
+    def __next__(self):
+        t = time.thread_time()
+        try:
+            return next(self._it)
+        finally:
+            self.cpu_s += time.thread_time() - t
 
 
 def write_online_outputs(pipe: SlamPipeline, smap: SlamMap, robot: Robot, cfg: SlamConfig, out: str | Path,
@@ -257,6 +278,8 @@ def summary_lines(m: dict) -> list[str]:
     lines = [f"log {m['log']} ({m['log_format']}), robot {m['robot']}, config {Path(str(m.get('config'))).name}{over}: "
              f"{m['duration_s']:.1f} s of data in "
              f"{m['wall_s']:.1f} s wall (real-time factor {m['real_time_factor']:.2f}), peak RSS {m['peak_rss_mb']:.0f} MB",
+             *([f"CPU: pipeline {m['cpu_s']:.2f} s (real-time factor {m['real_time_factor_cpu']:.1f}), reading the log "
+                f"{m['read_cpu_s']:.2f} s"] if m.get("cpu_s") and m.get("read_cpu_s") is not None else []),
              f"keyframes {m['keyframes']} of {m['candidates']} candidates; loops {m['loops']}",
              f"icp {m['icp']}", f"dropped {m['dropped'] or 'nothing'}"]
     if m.get("damage"):
@@ -355,6 +378,7 @@ def _metrics(pipe: SlamPipeline, ctx: RunContext, kf_t, kf) -> dict:
             "loops": {"accepted": loops.get("accepted", 0),
                       "rejected": {k: v for k, v in loops.items() if k != "accepted" and v}, "searches": pipe.backend.loops.searches},
             "cpu_s": ctx.cpu_s, "real_time_factor_cpu": ctx.duration_s / ctx.cpu_s if ctx.cpu_s else None,
+            "read_cpu_s": ctx.read_cpu_s,
             "icp": icp, "latency_ms": pipe.latency(), "latency_amortized_ms": amortized_latency(pipe, ctx.config.frontend.merge.accumulate.scans),
             "dropped": pipe.dropped(),
             "wheel_calibration": (pipe.frontend.calibration.report() if not ctx.reused_frontend else

@@ -69,6 +69,7 @@ def test_run_writes_every_file_of_the_contract(run_dir):
     # offline the map is drawn once at the final poses: one drawing per keyframe, no re-draws
     assert m["map_draws"] == m["keyframes"] and m["map_redrawn_keyframes"] == 0
     assert 0 < m["cpu_s"] and m["real_time_factor_cpu"] == pytest.approx(m["duration_s"] / m["cpu_s"])
+    assert 0 < m["read_cpu_s"] < m["cpu_s"]   # decoding the bag, timed apart from the pipeline
     amort = m["latency_amortized_ms"]
     assert amort["window_frames"] == 5 and amort["windows"] == m["merged_frames"] // 5
     assert amort["p99_ms"] <= m["latency_ms"]["total"]["max_ms"]
