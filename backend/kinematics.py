@@ -157,6 +157,28 @@ def tangent_covariance(increment, cov) -> np.ndarray:
     return rot @ np.asarray(cov) @ rot.T
 
 
+def _step_jacobian(dt: float, v: float, omega: float, method: Method) -> tuple[float, float, float, float]:
+    """Scalar :func:`step_jacobians` of one step: d(dx, dy)/dv and d(dx, dy)/domega (d dyaw/domega = dt)."""
+    phi = omega * dt
+    if method == "exact":
+        a = math.pi * (phi / math.pi)                # _arc_factors via numpy.sinc, its zero guard included
+        a = a if a else _EPS
+        h = math.pi * (phi / (2.0 * math.pi))
+        h = h if h else _EPS
+        s, c = math.sin(a) / a, math.sin(phi / 2.0) * (math.sin(h) / h)
+        if abs(phi) < _SERIES_PHI:                   # _arc_factor_derivatives
+            ds, dc = -phi / 3.0 + phi**3 / 30.0, 0.5 - phi**2 / 8.0 + phi**4 / 144.0
+        else:
+            ds, dc = (phi * math.cos(phi) - math.sin(phi)) / phi**2, (phi * math.sin(phi) - 1.0 + math.cos(phi)) / phi**2
+        return dt * s, dt * c, v * dt * dt * ds, v * dt * dt * dc
+    if method == "rk2":
+        ch, sh = math.cos(phi / 2.0), math.sin(phi / 2.0)
+        return dt * ch, dt * sh, -v * dt * dt * sh / 2.0, v * dt * dt * ch / 2.0
+    if method == "euler":
+        return dt, 0.0, 0.0, 0.0
+    raise ValueError(f"unknown integrator '{method}' (allowed: {', '.join(METHODS)})")
+
+
 def increment_covariance(dt, w_left, w_right, wheel_radius: float, wheel_base: float,
                          noise_density: float, slip_variance: float,
                          method: Method = "exact") -> tuple[np.ndarray, np.ndarray]:
@@ -167,31 +189,43 @@ def increment_covariance(dt, w_left, w_right, wheel_radius: float, wheel_base: f
     travel). Returns ``(dx, dy, dyaw)`` in the frame at the start and its 3 x 3 covariance
     there (m^2, m rad, rad^2). With ``P_n`` the end pose, a step's increment enters through
     ``[[1, 0, -(y_n - y_k+1)], [0, 1, x_n - x_k+1], [0, 0, 1]] @ blkdiag(R(yaw_k), 1)``.
+    Scalar loops (a call covers a few to a few tens of encoder steps, where numpy's per-call
+    overhead dominated); the poses are :func:`step_pose` chained from the origin, bit-identical to
+    :func:`integrate`; tests/test_kinematics.py checks the covariance against step_jacobians.
     """
-    dt = np.asarray(dt, dtype=np.float64)
-    w_left = np.asarray(w_left, dtype=np.float64)
-    w_right = np.asarray(w_right, dtype=np.float64)
-    v, omega = body_rates(w_left, w_right, wheel_radius, wheel_base)
-    poses = integrate(dt, v, omega, method)
-    end = poses[-1]
-    yaw_k, after = poses[:-1, 2], poses[1:]
-    n = dt.shape[0]
-    lever = np.zeros((n, 3, 3))
-    lever[:, 0, 0] = lever[:, 1, 1] = lever[:, 2, 2] = 1.0
-    lever[:, 0, 2] = -(end[1] - after[:, 1])
-    lever[:, 1, 2] = end[0] - after[:, 0]
-    rot = np.zeros((n, 3, 3))
-    rot[:, 0, 0] = rot[:, 1, 1] = np.cos(yaw_k)
-    rot[:, 0, 1], rot[:, 1, 0] = -np.sin(yaw_k), np.sin(yaw_k)
-    rot[:, 2, 2] = 1.0
-    wheels_to_body = np.array([[wheel_radius / 2.0, wheel_radius / 2.0],
-                               [-wheel_radius / wheel_base, wheel_radius / wheel_base]])
-    jac = lever @ rot @ step_jacobians(dt, v, omega, method) @ wheels_to_body  # n x 3 x 2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        var = np.where(dt[:, None] > 0, (noise_density**2 + slip_variance * np.abs(np.stack(
-            [w_left, w_right], axis=-1))) / dt[:, None], 0.0)
-    cov = np.einsum("nij,nj,nkj->ik", jac, var, jac)
-    end = end.copy()
+    dts = np.asarray(dt, dtype=np.float64).reshape(-1).tolist()
+    wls = np.asarray(w_left, dtype=np.float64).reshape(-1).tolist()
+    wrs = np.asarray(w_right, dtype=np.float64).reshape(-1).tolist()
+    r, b = float(wheel_radius), float(wheel_base)
+    poses = [(0.0, 0.0, 0.0)]
+    rates = []
+    for h, wl, wr in zip(dts, wls, wrs):
+        v, omega = r * (wr + wl) / 2.0, r * (wr - wl) / b
+        rates.append((v, omega))
+        poses.append(step_pose(poses[-1], h, v, omega, method))
+    xn, yn = poses[-1][0], poses[-1][1]
+    nd2 = noise_density ** 2
+    c00 = c01 = c02 = c11 = c12 = c22 = 0.0
+    for k, (h, wl, wr) in enumerate(zip(dts, wls, wrs)):
+        if not h > 0:
+            continue
+        v, omega = rates[k]
+        a0, a1, b0, b1 = _step_jacobian(h, v, omega, method)     # d(dx, dy)/dv, d(dx, dy)/domega
+        yaw = poses[k][2]
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        lx, ly = xn - poses[k + 1][0], yn - poses[k + 1][1]
+        for rate, dv, dw in ((wl, r / 2.0, -r / b), (wr, r / 2.0, r / b)):   # each wheel's column
+            jx, jy, jt = a0 * dv + b0 * dw, a1 * dv + b1 * dw, h * dw
+            gx, gy = cy * jx - sy * jy - ly * jt, sy * jx + cy * jy + lx * jt
+            var = (nd2 + slip_variance * abs(rate)) / h
+            c00 += var * gx * gx
+            c01 += var * gx * gy
+            c02 += var * gx * jt
+            c11 += var * gy * gy
+            c12 += var * gy * jt
+            c22 += var * jt * jt
+    cov = np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]])
+    end = np.array(poses[-1])
     end[2] = wrap_angle(end[2])
     return end, cov
 

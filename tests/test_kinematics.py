@@ -8,7 +8,7 @@ import pytest
 from mmwave_slam.backend.config import KinematicsConfig, load_backend_config
 from mmwave_slam.backend.kinematics import (
     METHODS, WheelOdometry, body_rates, compose_increments, increment_covariance, integrate,
-    relative_pose, step_increments, step_jacobians, step_pose, tangent_covariance)
+    relative_pose, step_increments, step_jacobians, step_pose, tangent_covariance, wrap_angle)
 from mmwave_slam.configs import ConfigError
 from mmwave_slam.configs.robot import load_robot
 from mmwave_slam.io.events import WheelSpeeds
@@ -243,3 +243,41 @@ def test_backend_config_loads_and_rejects_unknown_keys(tmp_path):
     bad.write_text("backend:\n  optimize:\n    method: newton\n")
     with pytest.raises(ConfigError, match="method"):
         load_backend_config(bad)
+
+
+def _reference_covariance(dt, wl, wr, method):
+    """The vectorized first-order propagation (step_jacobians, lever arms to the end pose)."""
+    cfg = KinematicsConfig()
+    v, w = body_rates(wl, wr, R, B)
+    poses = integrate(dt, v, w, method)
+    lever = np.repeat(np.eye(3)[None], len(dt), axis=0)
+    lever[:, 0, 2] = -(poses[-1, 1] - poses[1:, 1])
+    lever[:, 1, 2] = poses[-1, 0] - poses[1:, 0]
+    rot = np.repeat(np.eye(3)[None], len(dt), axis=0)
+    c, s = np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])
+    rot[:, 0, 0], rot[:, 0, 1], rot[:, 1, 0], rot[:, 1, 1] = c, -s, s, c
+    jac = lever @ rot @ step_jacobians(dt, v, w, method) @ np.array([[R / 2, R / 2], [-R / B, R / B]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        var = np.where(dt[:, None] > 0, (cfg.wheel_rate_noise_density ** 2 + cfg.wheel_slip_variance
+                                         * np.abs(np.stack([wl, wr], axis=-1))) / dt[:, None], 0.0)
+    return poses[-1], np.einsum("nij,nj,nkj->ik", jac, var, jac)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_scalar_covariance_equals_the_jacobian_propagation(method):
+    """increment_covariance (scalar loops) = the batched Jacobian form to rounding; the increment
+    bit-identical to integrate (random segments, zero-length steps, near-zero and fast turns)."""
+    cfg = KinematicsConfig()
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        n = int(rng.integers(1, 30))
+        dt = rng.uniform(0.0, 0.03, n)
+        dt[rng.random(n) < 0.1] = 0.0
+        wl = rng.normal(0.0, 5.0, n)
+        wr = wl + rng.normal(0.0, (1e-4, 0.1, 3.0)[trial % 3], n)
+        end, cov = increment_covariance(dt, wl, wr, R, B, cfg.wheel_rate_noise_density,
+                                        cfg.wheel_slip_variance, method)
+        ref_end, ref_cov = _reference_covariance(dt, wl, wr, method)
+        np.testing.assert_array_equal(end[:2], ref_end[:2])
+        assert end[2] == pytest.approx(float(wrap_angle(ref_end[2])), abs=0.0)
+        np.testing.assert_allclose(cov, ref_cov, rtol=1e-12, atol=1e-15 * np.abs(ref_cov).max())
