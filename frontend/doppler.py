@@ -19,6 +19,7 @@ angular spread, or too small a consensus. All randomness comes from the generato
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Sequence
 
@@ -68,10 +69,25 @@ def _refuse(n: int, valid: np.ndarray, reason: str) -> DopplerFit:
     return DopplerFit(None, None, valid, np.full(n, np.nan), z, z.copy(), reason)
 
 
-def _spread(a: np.ndarray) -> float:
-    """Smallest singular value of the design matrix over sqrt(rows): ~ the angular spread (rad).
-    (From the p x p Gram matrix: the same value as the SVD of the tall matrix, far cheaper.)"""
-    return float(np.sqrt(max(np.linalg.eigvalsh(a.T @ a)[0], 0.0) / len(a)))
+def _spread(gram: np.ndarray, rows: int) -> float:
+    """Smallest singular value of a design matrix over sqrt(rows): ~ the angular spread (rad), from
+    its p x p Gram matrix ``gram`` (the same value as the SVD of the tall matrix, far cheaper; 2 x 2
+    in closed form, the planar and non-holonomic models)."""
+    if gram.shape == (2, 2):
+        a, b, c = float(gram[0, 0]), float(gram[0, 1]), float(gram[1, 1])
+        low = 0.5 * (a + c) - math.hypot(0.5 * (a - c), b)
+    else:
+        low = float(np.linalg.eigvalsh(gram)[0])
+    return math.sqrt(max(low, 0.0) / rows)
+
+
+def _normal_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least squares ``a @ x = b`` by the normal equations (``a`` full rank: its spread was checked
+    or its rows are a consensus set); lstsq when they are singular."""
+    try:
+        return np.linalg.solve(a.T @ a, a.T @ b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(a, b, rcond=None)[0]
 
 
 def _smallest(keys: np.ndarray, p: int) -> np.ndarray:
@@ -115,7 +131,7 @@ def robust_linear_fit(a: np.ndarray, b: np.ndarray, threshold: np.ndarray, movin
     if len(idx) < need:
         return _refuse(n, valid, f"too few points: {len(idx)} valid, need {need}")
     av, bv, thr = a[idx], b[idx], threshold[idx]
-    spread = _spread(av)
+    spread = _spread(av.T @ av, len(av))
     if spread < cfg.min_spread:
         return _refuse(n, valid, f"degenerate geometry: spread {spread:.3f} < {cfg.min_spread}")
     k = cfg.ransac_hypotheses
@@ -131,19 +147,21 @@ def robust_linear_fit(a: np.ndarray, b: np.ndarray, threshold: np.ndarray, movin
     for _ in range(cfg.refine_iterations):
         if inl.sum() < p:
             break
-        sol = np.linalg.lstsq(av[inl], bv[inl], rcond=None)[0]
+        sol = _normal_solve(av[inl], bv[inl])
         inl = np.abs(bv - av @ sol) < thr
     n_in = int(inl.sum())
     need_in = max(need, int(np.ceil(cfg.min_inlier_fraction * len(idx))))
     if n_in < need_in:
         return _refuse(n, valid, f"too few inliers: {n_in} of {len(idx)}, need {need_in}")
-    spread_in = _spread(av[inl])
+    a_in = av[inl]
+    gram_in = a_in.T @ a_in
+    spread_in = _spread(gram_in, n_in)
     if spread_in < cfg.min_spread:
         return _refuse(n, valid, f"degenerate inlier geometry: spread {spread_in:.3f} < {cfg.min_spread}")
-    r_in = bv[inl] - av[inl] @ sol
+    r_in = bv[inl] - a_in @ sol
     dof = max(n_in - p, 1)
     sigma2 = max(float(r_in @ r_in) / dof, float(np.mean(noise_floor[idx][inl] ** 2)))
-    cov = sigma2 * np.linalg.inv(av[inl].T @ av[inl])
+    cov = sigma2 * np.linalg.inv(gram_in)
     residuals = np.full(n, np.nan)
     residuals[idx] = bv - av @ sol
     inliers = np.zeros(n, dtype=bool)

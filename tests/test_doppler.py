@@ -204,3 +204,19 @@ def test_sim_people_flagged_walls_kept() -> None:
     assert rep["clear_person_flag_rate"] > 0.85                 # radial speed > 1.5 x the moving gate
     assert rep["person_flag_rate"] > 0.6                         # all person points, tangential walkers too
     assert rep["wall_points"] > 5000 and rep["wall_false_flag_rate"] < 0.02
+
+
+def test_closed_form_spread_and_normal_solve_match_svd_and_lstsq():
+    """The 2 x 2 closed-form spread equals the SVD's smallest singular value / sqrt(N); the normal
+    equations equal lstsq on full-rank systems and fall back to it on singular ones."""
+    from mmwave_slam.frontend.doppler import _normal_solve, _spread
+    rng = np.random.default_rng(5)
+    for p in (2, 3):
+        for _ in range(50):
+            a = rng.normal(size=(int(rng.integers(p + 1, 60)), p)) * rng.uniform(0.01, 3.0, p)
+            b = rng.normal(size=len(a))
+            svd = np.linalg.svd(a, compute_uv=False)[-1] / np.sqrt(len(a))
+            assert _spread(a.T @ a, len(a)) == pytest.approx(svd, rel=1e-9, abs=1e-12)
+            np.testing.assert_allclose(_normal_solve(a, b), np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-9, atol=1e-12)
+    singular = np.ones((5, 2))
+    np.testing.assert_allclose(_normal_solve(singular, np.arange(5.0)), np.linalg.lstsq(singular, np.arange(5.0), rcond=None)[0])
