@@ -49,7 +49,7 @@ class PipelineConfig(Strict):
     redraw_every: int = Field(10, ge=1, description="keyframes between two on_poses_changed without a loop")
     batch_at_end: bool = Field(True, description="batch LM over the final graph when the data ends")
     seed: int = Field(0, description="seed of the run's numpy Generator (Doppler RANSAC, upsampler noise)")
-    keyframe_lag: int = Field(1, ge=0, description="keyframes whose graph update + loop search may still "
+    keyframe_lag: int = Field(3, ge=0, description="keyframes whose graph update + loop search may still "
                               "run on the worker thread when a new one is added (0: on the frame path)")
 
 
@@ -66,7 +66,9 @@ class PipelineSettings:
 class KeyframeUpdate:
     """One keyframe entering the graph: key, the candidate it came from, time (s), its pose in
     ``map`` right after the update, the composed ICP step (None for the first), the loop
-    candidates of its search and the wall time (ms) of the graph update and the loop search."""
+    candidates of its search, the wall time (ms) of the graph update and the loop search, and the
+    number of iSAM2 updates the graph had made when this keyframe's work ended (``graph_updates``:
+    exact at any lag, unlike reading ``graph.update_seconds`` from a listener)."""
 
     key: int
     candidate: int
@@ -77,6 +79,7 @@ class KeyframeUpdate:
     loops: list[LoopRecord]
     graph_ms: float
     loop_ms: float
+    graph_updates: int = 0
 
 
 @dataclass(eq=False)
@@ -193,7 +196,7 @@ class GraphBackend:
         end = time.perf_counter()
         self.keyframe_candidates.append(cand.index)
         return KeyframeUpdate(kf.key, cand.index, cand.t, self.graph.latest, kf, icp, loops,
-                              (mid - start) * 1e3, (end - mid) * 1e3)
+                              (mid - start) * 1e3, (end - mid) * 1e3, len(self.graph.update_seconds))
 
     def poses(self) -> dict[int, np.ndarray]:
         """Current iSAM2 estimate of every keyframe (key -> (x, y, yaw))."""
@@ -226,6 +229,7 @@ class SlamPipeline:
         self.final_poses: dict[int, np.ndarray] | None = None
         self._worker: ThreadPoolExecutor | None = None
         self._pending: deque[tuple[Future, Candidate]] = deque()   # on the worker, oldest first
+        self._worker_since_redraw = 0   # the worker's copy of _since_redraw (it alone touches it)
 
     # --- feeding -----------------------------------------------------------------------------
 
@@ -370,9 +374,18 @@ class SlamPipeline:
 
     def _work(self, item: KeyframeInput, cand: Candidate, snapshot: bool):
         """Worker thread: the keyframe's update and, when later keyframes may already be running at
-        its join (lag > 1), the poses right after it (what the synchronous run would notify)."""
+        its join (lag > 1) and its delivery will notify ``on_poses_changed`` (:meth:`_redraw_due`,
+        counted here in the same keyframe order as on delivery), the poses right after it (what the
+        synchronous run would notify). None otherwise: a snapshot costs a full iSAM2 estimate."""
         upd = self.backend.update(item, cand)
-        return upd, (self.backend.poses() if snapshot else None)
+        due = self._redraw_due(upd, self._worker_since_redraw + 1)
+        self._worker_since_redraw = 0 if due else self._worker_since_redraw + 1
+        return upd, (self.backend.poses() if snapshot and due else None)
+
+    def _redraw_due(self, upd: KeyframeUpdate, since: int) -> bool:
+        """Whether delivering ``upd`` notifies the pose listeners (a loop accepted, or ``since``
+        keyframes delivered since the last notification reached ``redraw_every``)."""
+        return any(r.accepted for r in upd.loops) or since >= self.config.pipeline.redraw_every
 
     def _frame_of(self, cand: Candidate):
         return next((f for f in reversed(self.frontend.frames) if f.candidate == cand.index), None)
@@ -395,7 +408,7 @@ class SlamPipeline:
             except Exception as exc:  # noqa: BLE001 - a failing listener must not stop SLAM
                 self._error("listener", f"keyframe {upd.key}", exc)
         self._since_redraw += 1
-        if any(r.accepted for r in upd.loops) or self._since_redraw >= self.config.pipeline.redraw_every:
+        if self._redraw_due(upd, self._since_redraw):
             self._notify_poses(self.backend.poses() if poses is None else poses)
         return [upd]
 

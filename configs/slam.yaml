@@ -295,4 +295,6 @@ pipeline:
   seed: 0                        # numpy Generator seed of the run (Doppler RANSAC, upsampler noise)
   # Keyframes whose graph update + loop search may still run on the worker thread (joined at a fixed
   # point, so results are identical to 0 = synchronous; docs/performance.md "keyframe worker").
-  keyframe_lag: 1
+  # 3: a long loop search no longer makes the next keyframe's frame wait at the join (measured on the
+  # 200 s corridor, docs/performance.md "Frame path off the backend"); 1 joined before the next keyframe.
+  keyframe_lag: 3

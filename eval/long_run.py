@@ -105,8 +105,8 @@ def run_long(run: SimulatedRun, config: SlamConfig | None = None, window_s: floa
     pipe = SlamPipeline(rob, cfg, np.random.default_rng(cfg.pipeline.seed))
     smap = SlamMap(cfg.mapping).attach(pipe)
     graph = pipe.backend.graph
-    upd_index: list[int] = []      # len(graph.update_seconds) after each keyframe's add
-    pipe.on_keyframe.append(lambda u: upd_index.append(len(graph.update_seconds)))
+    upd_index: list[int] = []      # len(graph.update_seconds) after each keyframe's work (exact at any lag)
+    pipe.on_keyframe.append(lambda u: upd_index.append(u.graph_updates))
     dur = run.duration_s
     edges = {"quarter": np.linspace(0.0, dur, quarters + 1)[1:],
              "window": np.append(np.arange(window_s, dur - 1e-9, window_s), dur)}

@@ -128,9 +128,10 @@ def test_unknown_slam_section_is_a_config_error(tmp_path):
 
 
 def test_keyframe_worker_gives_the_same_outputs_as_the_synchronous_run(tmp_path):
-    """40 s corridor: graph update + loop search on the worker thread, joined when the next (lag 1,
-    the default) or the third keyframe after is added, write the same trajectory and graph bytes as
-    the synchronous run (lag 0); the loop search is then off the frame path."""
+    """40 s corridor: graph update + loop search on the worker thread, joined when the next (lag 1)
+    or the third (lag 3, the default) keyframe after is added, write the same trajectory and graph
+    bytes as the synchronous run (lag 0); the loop search is then off the frame path. The pose
+    listeners get the same notifications (count and poses) at every lag."""
     from mmwave_slam.eval.run import run_log
     from mmwave_slam.io.bags import write_bag
     from mmwave_slam.sim.simulator import simulate
@@ -140,12 +141,24 @@ def test_keyframe_worker_gives_the_same_outputs_as_the_synchronous_run(tmp_path)
     sim = simulate(world, robot, 40.0, seed=1)
     bag = tmp_path / "corr40.mcap"
     write_bag(bag, sim.events, robot, {"world": world.name, "seed": 1, "duration_s": 40.0})
-    assert load_slam_config().pipeline.keyframe_lag == 1
-    metrics = {}
+    assert load_slam_config().pipeline.keyframe_lag == 3
+    metrics, notified = {}, {}
+    from mmwave_slam.backend import pipeline as pl
+    original = pl.SlamPipeline._notify_poses
     for lag in (0, 1, 3):
         cfg = load_slam_config()
         cfg = dataclasses.replace(cfg, pipeline=cfg.pipeline.model_copy(update={"keyframe_lag": lag}))
-        metrics[lag] = run_log(bag, tmp_path / str(lag), config=cfg, progress=False)
+        seen = notified[lag] = []
+        pl.SlamPipeline._notify_poses = lambda self, poses, seen=seen: (seen.append(dict(poses)), original(self, poses))
+        try:
+            metrics[lag] = run_log(bag, tmp_path / str(lag), config=cfg, progress=False)
+        finally:
+            pl.SlamPipeline._notify_poses = original
+    assert len(notified[0]) > 5
+    for lag in (1, 3):
+        assert len(notified[lag]) == len(notified[0])
+        for a, b in zip(notified[lag], notified[0]):
+            assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
     for lag in (1, 3):
         for name in ("trajectory.tum", "graph.g2o", "trajectory_scans.tum", "map.pgm"):
             assert (tmp_path / str(lag) / name).read_bytes() == (tmp_path / "0" / name).read_bytes(), (lag, name)
