@@ -122,19 +122,42 @@ class RadarGeometry:
 
         Returns ``(xyz (M,3) m in base_link, columns (M,2) doppler m/s and snr dB, drop counts)``.
         Rows with a non-finite x, y, z or Doppler are dropped (a NaN SNR is kept: "unknown").
+        (:func:`apply_frames` of this one frame with no planar motion.)
         """
-        pts = np.asarray(points, dtype=np.float64)
-        finite = np.isfinite(pts[:, X:Z + 1]).all(axis=1) & np.isfinite(pts[:, DOPPLER])
-        rng = np.hypot(pts[:, 0], pts[:, 1])
-        in_range = (rng >= self.range_window[0]) & (rng <= self.range_window[1])
-        xyz = pts[:, X:Z + 1] @ self.extrinsic[:3, :3].T + self.extrinsic[:3, 3]
-        with np.errstate(invalid="ignore"):
-            in_band = (xyz[:, 2] >= self.height_band[0]) & (xyz[:, 2] <= self.height_band[1])
-        keep = finite & in_range & in_band
-        counts = {"non_finite": int(np.count_nonzero(~finite)),
-                  "range": int(np.count_nonzero(finite & ~in_range)),
-                  "height": int(np.count_nonzero(finite & in_range & ~in_band))}
-        return xyz[keep], pts[keep][:, [DOPPLER, SNR]], counts
+        xyz, cols, _, counts = apply_frames([self], [points], np.eye(3)[None])
+        return xyz, cols, counts
+
+
+def apply_frames(geometries: list[RadarGeometry], frames: list[np.ndarray], planar: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    """:meth:`RadarGeometry.apply` of several radar frames at once, each then moved in the plane.
+
+    ``frames[i]`` (N_i x 5, radar frame of ``geometries[i]``); ``planar`` (F, 3, 3) a transform per
+    frame applied to x, y in base_link after the extrinsic (the deskew to the merge time). Returns
+    the kept points (M, 3) m, their (doppler, snr) columns (M, 2), the frame index of each kept
+    point (M,) and the drop counts summed over the frames (reasons :data:`DROP_REASONS`). One set
+    of array operations for all frames (a merge period holds one frame per radar or more).
+    """
+    sizes = [len(f) for f in frames]
+    pts = np.concatenate([np.asarray(f, dtype=np.float64).reshape(-1, 5) for f in frames]) if frames else np.zeros((0, 5))
+    of = np.repeat(np.arange(len(frames)), sizes)
+    ext = np.array([g.extrinsic for g in geometries]).reshape(-1, 4, 4)[of]
+    window = np.array([g.range_window for g in geometries], dtype=np.float64).reshape(-1, 2)[of]
+    band = np.array([g.height_band for g in geometries], dtype=np.float64).reshape(-1, 2)[of]
+    finite = np.isfinite(pts[:, X:Z + 1]).all(axis=1) & np.isfinite(pts[:, DOPPLER])
+    rng = np.hypot(pts[:, 0], pts[:, 1])
+    in_range = (rng >= window[:, 0]) & (rng <= window[:, 1])
+    xyz = np.einsum("nij,nj->ni", ext[:, :3, :3], pts[:, X:Z + 1]) + ext[:, :3, 3]
+    with np.errstate(invalid="ignore"):
+        in_band = (xyz[:, 2] >= band[:, 0]) & (xyz[:, 2] <= band[:, 1])
+    keep = finite & in_range & in_band
+    counts = {"non_finite": int(np.count_nonzero(~finite)),
+              "range": int(np.count_nonzero(finite & ~in_range)),
+              "height": int(np.count_nonzero(finite & in_range & ~in_band))}
+    xyz, of = xyz[keep], of[keep]
+    move = np.asarray(planar, dtype=np.float64).reshape(-1, 3, 3)[of]
+    xyz[:, :2] = np.einsum("nij,nj->ni", move[:, :2, :2], xyz[:, :2]) + move[:, :2, 2]
+    return xyz, pts[keep][:, [DOPPLER, SNR]], of, counts
 
 
 def robot_geometry(robot: Robot) -> dict[str, RadarGeometry]:

@@ -17,7 +17,7 @@ import numpy as np
 
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import AccumulateConfig, MergeConfig
-from mmwave_slam.frontend.geometry import DROP_REASONS, RadarGeometry, robot_geometry, transform_xy
+from mmwave_slam.frontend.geometry import DROP_REASONS, RadarGeometry, apply_frames, robot_geometry, transform_xy
 from mmwave_slam.frontend.scan import MergedScan
 from mmwave_slam.io.events import Event, RadarFrame, WheelSpeeds
 
@@ -117,7 +117,7 @@ class Merger:
 
     def _close(self, t_merge: float) -> MergedScan:
         pending, self._pending = self._pending, []
-        parts, seen = [], set()
+        used, seen, moves = [], set(), []
         pose_m = None
         for frame, geo in pending:
             try:
@@ -131,20 +131,25 @@ class Merger:
                 continue
             self.stats.frames[geo.name] += 1
             seen.add(geo.name)
-            xyz, cols, counts = geo.apply(frame.points)
-            self.stats.points_in += len(frame.points)
-            self.stats.points_kept += len(xyz)
-            for reason, n in counts.items():
-                self.stats.points_dropped[reason] += n
-            n = len(xyz)
-            origin = transform_xy(to_merge, geo.origin[None, :])
-            parts.append(MergedScan(t_merge, transform_xy(to_merge, xyz), np.repeat(origin, n, axis=0),
-                                    np.full(n, geo.index, dtype=int), cols[:, 0].copy(), cols[:, 1].copy()))
+            used.append((frame, geo))
+            moves.append(to_merge)
         for name in self.geometry:
             if name not in seen:
                 self.stats.silent_scans[name] += 1
-        scan = MergedScan.concatenate(t_merge, parts)
         self.stats.scans += 1
+        if not used:
+            self.stats.empty_scans += 1
+            return MergedScan.empty(t_merge)
+        geos = [g for _, g in used]
+        moves = np.array(moves)
+        xyz, cols, of, counts = apply_frames(geos, [f.points for f, _ in used], moves)
+        self.stats.points_in += sum(len(f.points) for f, _ in used)
+        self.stats.points_kept += len(xyz)
+        for reason, n in counts.items():
+            self.stats.points_dropped[reason] += n
+        origins = np.array([transform_xy(m, g.origin[None, :])[0] for m, g in zip(moves, geos)])
+        index = np.array([g.index for g in geos], dtype=int)
+        scan = MergedScan(t_merge, xyz, origins[of], index[of], cols[:, 0].copy(), cols[:, 1].copy())
         self.stats.empty_scans += int(len(scan) == 0)
         return scan
 

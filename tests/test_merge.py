@@ -131,3 +131,30 @@ def test_simulated_merge_runs_clean():
     assert st.points_in == st.points_kept + sum(st.points_dropped.values())
     assert all(v > 0 for v in st.frames.values()) and sum(st.frames_dropped.values()) == 0
     assert np.mean([len(s) for s in scans]) > 20
+
+
+def test_apply_frames_equals_per_frame_apply_and_deskew():
+    """The batched transform of several frames = each frame's RadarGeometry.apply, then its planar
+    move (points to 1e-12 m, same columns, frame index and summed drop counts)."""
+    from mmwave_slam.frontend.geometry import apply_frames, robot_geometry, se2, transform_xy
+    geos = list(robot_geometry(load_robot("thesis_3radar")).values())
+    rng = np.random.default_rng(2)
+    frames = [np.column_stack([rng.uniform(-6, 6, (n, 2)), rng.uniform(-0.5, 0.5, n), rng.normal(size=n),
+                               rng.uniform(5, 30, n)]) for n in (40, 0, 25)]
+    frames[0][3, 0] = np.nan
+    moves = np.array([se2(rng.normal(0, 0.1, 3)) for _ in frames])
+    xyz, cols, of, counts = apply_frames(geos, frames, moves)
+    total = {"non_finite": 0, "range": 0, "height": 0}
+    for k, (g, f) in enumerate(zip(geos, frames)):   # reference: the extrinsic and gates written out
+        base = f[:, :3] @ g.extrinsic[:3, :3].T + g.extrinsic[:3, 3]
+        finite = np.isfinite(f[:, :4]).all(axis=1)
+        rng_ok = (np.hypot(f[:, 0], f[:, 1]) >= g.range_window[0]) & (np.hypot(f[:, 0], f[:, 1]) <= g.range_window[1])
+        with np.errstate(invalid="ignore"):
+            band = (base[:, 2] >= g.height_band[0]) & (base[:, 2] <= g.height_band[1])
+        keep = finite & rng_ok & band
+        np.testing.assert_allclose(xyz[of == k], transform_xy(moves[k], base[keep]), atol=1e-12)
+        np.testing.assert_array_equal(cols[of == k], f[keep][:, [3, 4]])
+        total["non_finite"] += int((~finite).sum())
+        total["range"] += int((finite & ~rng_ok).sum())
+        total["height"] += int((finite & rng_ok & ~band).sum())
+    assert counts == total and counts["non_finite"] == 1 and counts["range"] > 0
