@@ -141,6 +141,8 @@ class LoopClosureConfig(Strict):
     target_cache: int = Field(128, ge=1, description="candidate submaps kept prepared for registration")
     coarse_iterations: int = Field(4, ge=1, description="ICP steps from every start before refining the best")
     refine_starts: int = Field(2, ge=0, description="starts besides the first refined to max_iterations")
+    convergence: float = Field(1e-4, gt=0, description="a start stops when its step (norm of dx m, dy m, "
+                               "dyaw rad) is below this, as frontend.icp.convergence")
     degenerate_ratio: float = Field(0.0, ge=0, le=1, description="position information ratio below which the weak direction is inflated")
     weak_variance: float = Field(1.0, gt=0, description="m^2 along the weak direction of a degenerate match")
     min_degeneracy_ratio: float = Field(0.0, ge=0, le=1, description="position information ratio below which a match is refused")

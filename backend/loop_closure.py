@@ -104,7 +104,7 @@ def _residuals(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: 
 def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, iterations: int,
                   cfg: LoopClosureConfig) -> np.ndarray:
     """``iterations`` damped, Geman-McClure weighted point-to-line Gauss-Newton steps from every
-    pose (S, 3) at once; a pose stops when its step is below 1e-5 or it has < 3 line partners."""
+    pose (S, 3) at once; a pose stops when its step is below ``cfg.convergence`` or it has < 3 line partners."""
     poses = np.array(poses, dtype=np.float64).reshape(-1, 3)
     damping = np.diag(cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64))
     s2 = cfg.point_sigma ** 2
@@ -125,7 +125,7 @@ def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, ite
         moved = poses[active] + step
         moved[:, 2] = wrap_angle(moved[:, 2])
         poses[active] = moved
-        still = ok & (np.linalg.norm(step, axis=1) >= 1e-5)
+        still = ok & (np.linalg.norm(step, axis=1) >= cfg.convergence)
         active[np.flatnonzero(active)[~still]] = False
     return poses
 

@@ -153,6 +153,10 @@ backend:
     # refine_starts best others continue to max_iterations (all starts in one vectorized KD query).
     coarse_iterations: 4
     refine_starts: 2
+    # A start stops when its step is below this (kiss-icp's default, as frontend.icp.convergence). 1e-5
+    # ran most refined starts to max_iterations; 1e-4 gives the same 114 verdicts on the 200 s corridor
+    # with accepted poses within 3.3 mm and ~18 % less verification CPU (docs/performance.md).
+    convergence: 1.0e-4
     # Corridor aliasing: the along-corridor information of a match is weak. Below degenerate_ratio
     # (weakest / strongest eigenvalue of the x, y information) the weak direction's variance is raised
     # to weak_variance m^2 (the loop then fixes only the cross-corridor offset and yaw); below
