@@ -153,6 +153,10 @@ backend:
     # refine_starts best others continue to max_iterations (all starts in one vectorized KD query).
     coarse_iterations: 4
     refine_starts: 2
+    # A start stops when its step is below this (kiss-icp's default, as frontend.icp.convergence). 1e-5
+    # ran most refined starts to max_iterations; 1e-4 gives the same 114 verdicts on the 200 s corridor
+    # with accepted poses within 3.3 mm and ~18 % less verification CPU (docs/performance.md).
+    convergence: 1.0e-4
     # Corridor aliasing: the along-corridor information of a match is weak. Below degenerate_ratio
     # (weakest / strongest eigenvalue of the x, y information) the weak direction's variance is raised
     # to weak_variance m^2 (the loop then fixes only the cross-corridor offset and yaw); below
@@ -295,4 +299,6 @@ pipeline:
   seed: 0                        # numpy Generator seed of the run (Doppler RANSAC, upsampler noise)
   # Keyframes whose graph update + loop search may still run on the worker thread (joined at a fixed
   # point, so results are identical to 0 = synchronous; docs/performance.md "keyframe worker").
-  keyframe_lag: 1
+  # 3: a long loop search no longer makes the next keyframe's frame wait at the join (measured on the
+  # 200 s corridor, docs/performance.md "Frame path off the backend"); 1 joined before the next keyframe.
+  keyframe_lag: 3
