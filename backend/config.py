@@ -43,6 +43,8 @@ class WheelCalibrationConfig(Strict):
     icp_sigma_floor: tuple[float, float, float] = Field((0.005, 0.005, 0.002), description="m, m, rad added to the ICP covariance")
     min_speed: float = Field(0.1, ge=0, description="m/s of wheel speed a Doppler sample needs")
     min_yaw_rate: float = Field(0.2, ge=0, description="rad/s of wheel yaw rate a Doppler yaw sample needs")
+    doppler_elevation_sigma: float = Field(0.05, ge=0, description="rad; elevation noise of the radars, "
+                                           "for the elevation-window bias of the Doppler speed (0: not modelled)")
     doppler_sigma_floor: tuple[float, float] = Field((0.01, 0.02), description="m/s, rad/s added to the Doppler covariance")
     gate_chi2_2dof: float = Field(9.21, gt=0, description="Mahalanobis^2 gate of an ICP translation residual (2 dof)")
     gate_chi2_1dof: float = Field(6.63, gt=0, description="Mahalanobis^2 gate of a yaw or Doppler speed residual (1 dof)")

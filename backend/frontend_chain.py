@@ -22,6 +22,7 @@ import numpy as np
 from mmwave_slam.backend.calibration import WheelCalibration
 from mmwave_slam.backend.candidates import Candidate, FrameRecord, PoseOdometry, PoseOdometryConfig, laser_to_scan
 from mmwave_slam.backend.config import KinematicsConfig
+from mmwave_slam.backend.doppler_scale import DopplerSpeed
 from mmwave_slam.backend.kinematics import WheelOdometry
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import FrontendConfig
@@ -55,6 +56,8 @@ class FrontendChain:
         self.calibration = WheelCalibration(kinematics.calibration)
         self.lasers = {s.name: (s.mount.matrix(), s.range_window) for s in robot.lasers}
         self.resolutions = radar_resolutions(robot, config.doppler) if robot.radars else np.zeros(0)
+        sigma = kinematics.calibration.doppler_elevation_sigma
+        self.doppler_speed = DopplerSpeed(robot, sigma) if robot.radars and sigma > 0 else None
         self.candidates: list[Candidate] = []
         self.frames: list[FrameRecord] = []
         self.counts: Counter = Counter()      # events used, Doppler outcomes, upsampler totals
@@ -149,7 +152,8 @@ class FrontendChain:
         if not fit.ok:
             return scan
         self.counts["doppler_moving_points"] += int(fit.moving.sum())
-        self._calibrate_with_doppler(scan.t, fit.params, fit.covariance)
+        speed = None if self.doppler_speed is None else self.doppler_speed.speed(scan, fit)
+        self._calibrate_with_doppler(scan.t, fit.params if speed is None else speed, fit.covariance)
         return flag_moving(scan, fit)
 
     def _calibrate_with_doppler(self, t: float, params: np.ndarray, cov: np.ndarray) -> None:

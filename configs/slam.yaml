@@ -38,7 +38,8 @@ backend:
       # "Wheel calibration"): radar ICP steps underestimate the forward motion by 2-8 % even where
       # well constrained (specular wall returns travel with the robot), so they are off for the
       # translation; ICP yaw is within 0.3 % of the truth; Doppler forward speed within 0.35 %,
-      # Doppler yaw rate 1.4 % low (small lever arms), so off for the yaw.
+      # Doppler yaw rate 1.4 % low (small lever arms), so off for the yaw. (The 0.35 % was the
+      # elevation-window bias, now modelled: doppler_elevation_sigma below.)
       icp_translation: false
       icp_yaw: true
       doppler_translation: true
@@ -55,6 +56,11 @@ backend:
       min_speed: 0.1             # m/s
       min_yaw_rate: 0.2          # rad/s
       doppler_sigma_floor: [0.01, 0.02]        # m/s, rad/s
+      # Elevation noise of the radars (rad), for the Doppler speed's elevation-window bias
+      # (backend/doppler_scale.py): the simulator's elevation_noise (configs/sim.yaml: the IWR1843AOP
+      # measures elevation with 2 antenna rows, so it is poor); 0 = not modelled. Measured (200 s corridor
+      # seed 1): k_t 1.0033 -> 1.0082 (true 1.008), docs/backend.md "Doppler elevation bias".
+      doppler_elevation_sigma: 0.05
       gate_chi2_2dof: 9.21       # chi2(2) 99 %
       gate_chi2_1dof: 6.63       # chi2(1) 99 %
       # The stated ICP / Doppler covariances are conservative (measured variance factors ~0.1 / ~0.6);

@@ -1,0 +1,95 @@
+"""Doppler speed with the elevation-window bias modelled (backend/doppler_scale.py)."""
+
+import numpy as np
+import pytest
+
+from mmwave_slam.backend.doppler_scale import DopplerSpeed, ElevationPrior
+from mmwave_slam.configs.robot import load_robot
+from mmwave_slam.frontend.config import DopplerConfig
+from mmwave_slam.frontend.doppler import ego_motion_from_scan
+from mmwave_slam.frontend.scan import MergedScan
+
+WINDOW = (-0.2618, 0.0)     # rad, the thesis chirp's aoaFovCfg elevation window
+SIGMA = 0.05                # rad, elevation noise
+
+
+def _edge_elevations(rng, n, share_low=0.6):
+    """True elevations piled up at the window's edges (as on the corridor), measured with noise and
+    kept only inside the window (the TI aoaFovCfg filter): returns (true, measured)."""
+    true = np.where(rng.random(3 * n) < share_low, WINDOW[0], WINDOW[1])
+    meas = true + rng.normal(0.0, SIGMA, len(true))
+    keep = (meas >= WINDOW[0]) & (meas <= WINDOW[1])
+    return true[keep][:n], meas[keep][:n]
+
+
+def test_prior_recovers_edge_masses_and_the_expected_cosine():
+    rng = np.random.default_rng(3)
+    true, meas = _edge_elevations(rng, 20000)
+    prior = ElevationPrior(WINDOW, SIGMA)
+    for chunk in np.array_split(meas, 400):       # as online: a few points per scan
+        prior.add(chunk)
+    p, nodes = prior.true_distribution(), prior.nodes
+    assert p[nodes < WINDOW[0] + 0.04].sum() == pytest.approx(0.6, abs=0.03)   # lower edge (within ~1 sigma)
+    assert p[nodes > WINDOW[1] - 0.04].sum() == pytest.approx(0.4, abs=0.03)   # upper edge
+    assert p[(nodes > WINDOW[0] + 0.06) & (nodes < WINDOW[1] - 0.06)].sum() < 0.01   # nothing in between
+    # the bias being removed: cos(e_m) is too large at the lower edge, E[cos el | e_m] is not
+    raw = np.mean(np.cos(meas) - np.cos(true))
+    fixed = np.mean(prior.expected_cos(meas) - np.cos(true))
+    assert raw > 2e-3
+    assert abs(fixed) < 0.15 * raw
+
+
+def test_prior_refuses_bad_window_and_ignores_nan():
+    with pytest.raises(ValueError):
+        ElevationPrior((0.0, 0.0), SIGMA)
+    with pytest.raises(ValueError):
+        ElevationPrior(WINDOW, 0.0)
+    prior = ElevationPrior(WINDOW, SIGMA)
+    prior.add(np.array([np.nan, -0.1]))
+    assert prior.counts.sum() == 1
+
+
+def _scan(rng, robot, v, n_per_radar=40):
+    """A merged scan of static points seen by every radar while the base drives at ``v`` m/s straight."""
+    pts, origin, radar, dop = [], [], [], []
+    for k, r in enumerate(robot.radars):
+        ext = robot.extrinsic(r.name)
+        true, meas = _edge_elevations(rng, n_per_radar)
+        az = rng.uniform(-1.2, 1.2, n_per_radar)
+        rng_m = rng.uniform(1.0, 3.0, n_per_radar)
+        d_true = np.column_stack([np.cos(true) * np.cos(az), np.cos(true) * np.sin(az), np.sin(true)]) @ ext[:3, :3].T
+        d_meas = np.column_stack([np.cos(meas) * np.cos(az), np.cos(meas) * np.sin(az), np.sin(meas)]) @ ext[:3, :3].T
+        dop.append(-(d_true @ np.array([v, 0.0, 0.0])))           # static world, pure translation
+        origin.append(np.broadcast_to(ext[:3, 3], (n_per_radar, 3)))
+        pts.append(ext[:3, 3] + rng_m[:, None] * d_meas)
+        radar.append(np.full(n_per_radar, k))
+    n = n_per_radar * len(robot.radars)
+    return MergedScan(0.0, np.vstack(pts), np.vstack(origin), np.concatenate(radar), np.concatenate(dop), np.zeros(n))
+
+
+def test_corrected_speed_removes_the_elevation_bias():
+    """Noise-free Doppler, edge-piled elevations: the plain solve is ~0.5 % low, the corrected one
+    within 0.1 % after the prior has seen a few hundred scans."""
+    robot = load_robot("thesis_3radar")
+    cfg = DopplerConfig()
+    rng = np.random.default_rng(7)
+    model = DopplerSpeed(robot, SIGMA)
+    plain, fixed = [], []
+    for _ in range(300):
+        scan = _scan(rng, robot, 0.5)
+        fit = ego_motion_from_scan(scan, robot, cfg, rng)
+        assert fit.ok
+        plain.append(fit.params[0])
+        fixed.append(model.speed(scan, fit)[0])
+    plain, fixed = np.mean(plain[100:]), np.mean(fixed[100:])
+    assert plain / 0.5 < 0.997
+    assert fixed / 0.5 == pytest.approx(1.0, abs=1e-3)
+
+
+def test_refused_fit_gives_no_speed():
+    robot = load_robot("thesis_3radar")
+    rng = np.random.default_rng(1)
+    scan = _scan(rng, robot, 0.5, n_per_radar=1)
+    fit = ego_motion_from_scan(scan, robot, DopplerConfig(), rng)
+    assert not fit.ok
+    assert DopplerSpeed(robot, SIGMA).speed(scan, fit) is None
