@@ -67,10 +67,13 @@ backend:
       # after min_samples the a posteriori variance factor rescales them, never below this floor.
       min_variance_factor: 0.01
       # A scale is applied once 1-sigma < 0.3 % (translation; well below the 0.8 % it has to remove)
-      # or 0.6 % (yaw; the simulated yaw error is 2.3 %) after 30 accepted samples; |k - 1| > 0.2 is
-      # never applied (a mis-configured robot, not wear).
+      # or 1 % (yaw; the simulated yaw error is 2.3 %: applying the estimate lowers the expected yaw
+      # error once its sigma is below the error it removes) after 30 accepted samples; |k - 1| > 0.2 is
+      # never applied (a mis-configured robot, not wear). Yaw 0.6 % -> 1 %: applied from ~87 s instead
+      # of ~164 s on the 200 s corridor, ATE 0.051 -> 0.035 m (seeds 2/3: 0.071/0.079 -> 0.050/0.051 m;
+      # docs/backend.md "Wheel calibration"; before the Doppler elevation model it gave no gain).
       confident_sigma: 0.003
-      yaw_confident_sigma: 0.006
+      yaw_confident_sigma: 0.01
       min_samples: 30
       max_deviation: 0.2
   optimize:
