@@ -11,8 +11,8 @@ bias"). A uniform prior on ``el`` would push the wrong way: the prior has to be 
 
 Model (empirical Bayes, per radar): ``el`` takes values on a grid over ``[e0, e1]`` with unknown weights;
 the measured elevations are that mixture of normals, truncated to the window. The weights are the
-nonparametric maximum-likelihood estimate from a histogram of every inlier's ``e_m`` so far (EM, a few
-warm-started iterations per scan). Each point's horizontal direction is then scaled by
+nonparametric maximum-likelihood estimate from a histogram of every inlier's ``e_m`` so far (EM, warm-started,
+one iteration per scan). Each point's horizontal direction is then scaled by
 ``E[cos el | e_m] / cos(e_m)`` and (v, w) re-solved by least squares over the Doppler fit's inliers.
 Angles in rad in each radar's mounting frame (elevation above its x-y plane); directions and lever
 arms in ``base_link``.
@@ -27,55 +27,76 @@ from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.doppler import DopplerFit, ego_design, unit_directions
 from mmwave_slam.frontend.scan import MergedScan
 
-# Numerical resolution of the deconvolution (not tunables): the grid and histogram are far finer than
-# the ~3 deg elevation noise, and 3 warm-started EM iterations per scan (~13 scans/s) converge within
-# the first seconds of driving (the weights change by < 1e-3 per scan after ~200 scans on the corridor).
+# Numerical resolution of the deconvolution (not tunables): the grid (10 mrad) and histogram (5 mrad)
+# are far finer than the ~50 mrad elevation noise; one warm-started EM iteration per merged scan
+# recovers edge masses to 0.03 within 400 scans (tests/test_doppler_scale.py), ~0.1 ms per scan.
 _NODES = 27
 _BINS = 52
-_EM_ITERATIONS = 3
 
 
 class ElevationPrior:
-    """Distribution of the true elevation of one radar's returns over its window (rad), estimated
-    from the measured elevations (see the module docstring)."""
+    """Distributions of the true elevation of the returns of R radars, each over its own window (rad),
+    estimated from the measured elevations (see the module docstring). Radar ``k`` with an empty window
+    (``e1 <= e0``: a 2-D array measures no elevation) is left uncorrected."""
 
-    def __init__(self, window: tuple[float, float], sigma: float):
-        lo, hi = float(window[0]), float(window[1])
-        if not hi > lo or sigma <= 0:
-            raise ValueError(f"elevation window {window} must be increasing and sigma {sigma} > 0")
+    def __init__(self, windows, sigma: float):
+        win = np.asarray(windows, dtype=np.float64).reshape(-1, 2)
+        if sigma <= 0:
+            raise ValueError(f"elevation sigma must be > 0 rad, got {sigma}")
         self.sigma = float(sigma)
-        self.nodes = np.linspace(lo, hi, _NODES)
-        self.edges = np.linspace(lo, hi, _BINS + 1)
-        centres = 0.5 * (self.edges[1:] + self.edges[:-1])
-        self._z = ndtr((hi - self.nodes) / sigma) - ndtr((lo - self.nodes) / sigma)   # P(kept | node)
-        self._bin_lik = self._likelihood(centres)
-        self.counts = np.zeros(_BINS)
-        self.weights = np.full(_NODES, 1.0 / _NODES)     # mixing weights of the *observed* mixture
+        self.active = win[:, 1] > win[:, 0]
+        lo, hi = win[:, 0], np.where(self.active, win[:, 1], win[:, 0] + 1.0)   # placeholder span if inactive
+        frac = np.linspace(0.0, 1.0, _NODES)
+        self.nodes = lo[:, None] + (hi - lo)[:, None] * frac                      # (R, K)
+        self._lo, self._width = lo, (hi - lo) / _BINS
+        centres = lo[:, None] + self._width[:, None] * (np.arange(_BINS) + 0.5)   # (R, B)
+        self._z = ndtr((hi[:, None] - self.nodes) / sigma) - ndtr((lo[:, None] - self.nodes) / sigma)
+        self._bin_lik = np.exp(-0.5 * np.square((centres[:, :, None] - self.nodes[:, None, :]) / sigma)) / self._z[:, None, :]
+        self._cos = np.cos(self.nodes)
+        self._centre_cos = np.cos(centres)
+        self.counts = np.zeros((len(win), _BINS))
+        self.weights = np.full((len(win), _NODES), 1.0 / _NODES)   # mixing weights of the *observed* mixture
+        self._table = np.ones((len(win), _BINS))                     # E[cos el | bin] / cos(bin centre)
 
-    def _likelihood(self, e_m: np.ndarray) -> np.ndarray:
-        """(N, nodes) density of ``e_m`` given each node (truncated normal, up to a constant)."""
-        return np.exp(-0.5 * np.square((e_m[:, None] - self.nodes[None, :]) / self.sigma)) / self._z
+    def add_and_ratio(self, e_m: np.ndarray, radar: np.ndarray) -> np.ndarray:
+        """Add measured elevations ``e_m`` (N,) rad of radars ``radar`` (N, int) to the histograms,
+        refine the weights by EM, and return ``E[cos el | e_m] / cos(e_m)`` (N,) per point (the
+        bin-centre value: 5 mrad bins on the thesis window, so the rounding averages out); points
+        outside their window or of a radar without one get 1 and are not counted."""
+        pos = (e_m - self._lo[radar]) / self._width[radar]
+        ok = (pos >= 0.0) & (pos <= _BINS) & self.active[radar]           # False for NaN too
+        idx = np.minimum(pos[ok].astype(np.int64), _BINS - 1)
+        n_r = len(self.counts)
+        self.counts += np.bincount(radar[ok] * _BINS + idx, minlength=n_r * _BINS).reshape(n_r, _BINS)
+        self._em_step()
+        out = np.ones(len(e_m))
+        out[ok] = self._table[radar[ok], idx]
+        return out
 
-    def add(self, e_m: np.ndarray) -> None:
-        """Add measured elevations (rad) to the histogram and refine the weights by EM."""
-        e_m = np.asarray(e_m, dtype=np.float64)
-        self.counts += np.histogram(e_m[np.isfinite(e_m)], self.edges)[0]
-        total = self.counts.sum()
-        if total == 0:
-            return
-        for _ in range(_EM_ITERATIONS):
-            resp = self._bin_lik * self.weights
-            resp /= np.maximum(resp.sum(axis=1, keepdims=True), 1e-300)
-            self.weights = (self.counts @ resp) / total
+    def add(self, e_m, radar) -> None:
+        """:meth:`add_and_ratio` without the ratios."""
+        self.add_and_ratio(np.asarray(e_m, dtype=np.float64), np.asarray(radar, dtype=np.int64))
 
-    def expected_cos(self, e_m: np.ndarray) -> np.ndarray:
-        """``E[cos el | e_m]`` (N,) under the current weights."""
-        post = self._likelihood(np.asarray(e_m, dtype=np.float64)) * self.weights
-        return (post @ np.cos(self.nodes)) / np.maximum(post.sum(axis=1), 1e-300)
+    def _em_step(self) -> None:
+        """One EM iteration, warm-started, without forming the (R, B, K) responsibilities; the table
+        uses the weights before the step (one iteration behind). Radars with no counts keep theirs."""
+        w = self.weights
+        denom = np.maximum(np.einsum("rbk,rk->rb", self._bin_lik, w), 1e-300)
+        self._table = np.einsum("rbk,rk->rb", self._bin_lik, w * self._cos) / denom / self._centre_cos
+        totals = self.counts.sum(axis=1, keepdims=True)
+        step = w * np.einsum("rb,rbk->rk", self.counts / denom, self._bin_lik) / np.maximum(totals, 1.0)
+        self.weights = np.where(totals > 0, step, w)
 
-    def true_distribution(self) -> np.ndarray:
-        """Weights of the true elevations on ``nodes`` (sum 1): the observed ones over P(kept)."""
-        p = self.weights / self._z
+    def expected_cos(self, e_m: np.ndarray, radar: np.ndarray) -> np.ndarray:
+        """``E[cos el | e_m]`` (N,), exact for each point (not binned)."""
+        e_m, radar = np.asarray(e_m, dtype=np.float64), np.asarray(radar, dtype=np.int64)
+        post = (np.exp(-0.5 * np.square((e_m[:, None] - self.nodes[radar]) / self.sigma))
+                / self._z[radar] * self.weights[radar])
+        return np.einsum("nk,nk->n", post, self._cos[radar]) / np.maximum(post.sum(axis=1), 1e-300)
+
+    def true_distribution(self, radar: int = 0) -> np.ndarray:
+        """Weights of the true elevations on ``nodes[radar]`` (sum 1): the observed ones over P(kept)."""
+        p = self.weights[radar] / self._z[radar]
         return p / p.sum()
 
 
@@ -87,9 +108,7 @@ class DopplerSpeed:
         ext = [robot.extrinsic(r.name) for r in robot.radars]
         self.rotations = np.array([e[:3, :3] for e in ext]).reshape(-1, 3, 3)
         self.levers = np.array([e[:3, 3] for e in ext]).reshape(-1, 3)
-        windows = [robot.radar_model(r.name).elevation_fov_rad for r in robot.radars]
-        # a radar without an elevation window (2-D array, e0 == e1) measures no elevation: nothing to correct
-        self.priors = [ElevationPrior(w, sigma) if w[1] > w[0] else None for w in windows]
+        self.prior = ElevationPrior([robot.radar_model(r.name).elevation_fov_rad for r in robot.radars], sigma)
 
     def speed(self, scan: MergedScan, fit: DopplerFit) -> np.ndarray | None:
         """(v m/s, w rad/s) re-solved over ``fit.inliers`` with the corrected directions; None when the
@@ -101,15 +120,12 @@ class DopplerSpeed:
         if use.sum() < 3:
             return None
         dirs, radar = dirs[use], scan.radar[use]
-        in_radar = np.einsum("nji,nj->ni", self.rotations[radar], dirs)      # R^T d per point
-        e_m = np.arcsin(np.clip(in_radar[:, 2], -1.0, 1.0))
-        scale = np.ones(len(e_m))
-        for k in np.unique(radar):
-            if self.priors[k] is None:
-                continue
-            sel = radar == k
-            self.priors[k].add(e_m[sel])
-            scale[sel] = self.priors[k].expected_cos(e_m[sel]) / np.maximum(np.cos(e_m[sel]), 1e-9)
-        dirs[:, :2] *= scale[:, None]
+        in_radar_z = np.einsum("nj,nj->n", self.rotations[radar, :, 2], dirs)    # (R^T d)_z per point
+        e_m = np.arcsin(np.minimum(np.maximum(in_radar_z, -1.0), 1.0))
+        dirs[:, :2] *= self.prior.add_and_ratio(e_m, radar)[:, None]
         a = ego_design(dirs, self.levers[radar], lateral=len(fit.params) > 2)
-        return np.linalg.lstsq(a, scan.doppler[use], rcond=None)[0][:2]
+        try:
+            sol = np.linalg.solve(a.T @ a, a.T @ scan.doppler[use])
+        except np.linalg.LinAlgError:      # degenerate geometry (the fit itself checks its spread)
+            return None
+        return sol[:2] if np.isfinite(sol).all() else None

@@ -152,21 +152,26 @@ class FrontendChain:
         if not fit.ok:
             return scan
         self.counts["doppler_moving_points"] += int(fit.moving.sum())
-        speed = None if self.doppler_speed is None else self.doppler_speed.speed(scan, fit)
-        self._calibrate_with_doppler(scan.t, fit.params if speed is None else speed, fit.covariance)
+        self._calibrate_with_doppler(scan, fit)
         return flag_moving(scan, fit)
 
-    def _calibrate_with_doppler(self, t: float, params: np.ndarray, cov: np.ndarray) -> None:
-        """Feed the Doppler (v, w) of the merge period ending at ``t`` and the raw wheel (v, w) over
-        the same period to the wheel calibration."""
-        period = self.config.merge.period
+    def _calibrate_with_doppler(self, scan: MergedScan, fit) -> None:
+        """Feed the Doppler (v, w) of the merge period ending at ``scan.t`` and the raw wheel (v, w) over
+        the same period to the wheel calibration; the Doppler speed is the elevation-corrected one
+        (backend/doppler_scale.py) when the calibration will use it as a forward-speed sample."""
+        period, cal = self.config.merge.period, self.calibration.config
         try:
-            inc, inc_cov = self.odometry.increment_with_covariance(t - period, t)
+            inc, inc_cov = self.odometry.increment_with_covariance(scan.t - period, scan.t)
         except ValueError:
             return
         wheel = np.array([np.hypot(inc[0], inc[1]) * np.sign(inc[0]), inc[2]]) / period
         wheel_cov = inc_cov[np.ix_([0, 2], [0, 2])] / period ** 2
-        self.calibration.update_velocity(wheel, wheel_cov, params[:2], cov[:2, :2], t)
+        params = fit.params
+        if (self.doppler_speed is not None and cal.enabled and cal.doppler_translation
+                and abs(wheel[0]) >= cal.min_speed):
+            speed = self.doppler_speed.speed(scan, fit)
+            params = params if speed is None else speed
+        self.calibration.update_velocity(wheel, wheel_cov, params[:2], fit.covariance[:2, :2], scan.t)
 
     def _candidate(self, scan: MergedScan, frame: FrameRecord | None) -> list[Candidate]:
         try:

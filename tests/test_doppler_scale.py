@@ -16,7 +16,7 @@ SIGMA = 0.05                # rad, elevation noise
 def _edge_elevations(rng, n, share_low=0.6):
     """True elevations piled up at the window's edges (as on the corridor), measured with noise and
     kept only inside the window (the TI aoaFovCfg filter): returns (true, measured)."""
-    true = np.where(rng.random(3 * n) < share_low, WINDOW[0], WINDOW[1])
+    true = np.where(rng.random(6 * n + 20) < share_low, WINDOW[0], WINDOW[1])
     meas = true + rng.normal(0.0, SIGMA, len(true))
     keep = (meas >= WINDOW[0]) & (meas <= WINDOW[1])
     return true[keep][:n], meas[keep][:n]
@@ -25,28 +25,32 @@ def _edge_elevations(rng, n, share_low=0.6):
 def test_prior_recovers_edge_masses_and_the_expected_cosine():
     rng = np.random.default_rng(3)
     true, meas = _edge_elevations(rng, 20000)
-    prior = ElevationPrior(WINDOW, SIGMA)
+    prior = ElevationPrior([WINDOW], SIGMA)
     for chunk in np.array_split(meas, 400):       # as online: a few points per scan
-        prior.add(chunk)
-    p, nodes = prior.true_distribution(), prior.nodes
+        prior.add(chunk, np.zeros(len(chunk), int))
+    p, nodes = prior.true_distribution(0), prior.nodes[0]
+    ratio = prior.add_and_ratio(meas, np.zeros(len(meas), int))
     assert p[nodes < WINDOW[0] + 0.04].sum() == pytest.approx(0.6, abs=0.03)   # lower edge (within ~1 sigma)
     assert p[nodes > WINDOW[1] - 0.04].sum() == pytest.approx(0.4, abs=0.03)   # upper edge
     assert p[(nodes > WINDOW[0] + 0.06) & (nodes < WINDOW[1] - 0.06)].sum() < 0.01   # nothing in between
     # the bias being removed: cos(e_m) is too large at the lower edge, E[cos el | e_m] is not
+    zeros = np.zeros(len(meas), int)
     raw = np.mean(np.cos(meas) - np.cos(true))
-    fixed = np.mean(prior.expected_cos(meas) - np.cos(true))
+    fixed = np.mean(prior.expected_cos(meas, zeros) - np.cos(true))
+    binned = np.mean(ratio * np.cos(meas) - np.cos(true))
     assert raw > 2e-3
     assert abs(fixed) < 0.15 * raw
+    assert abs(binned) < 0.15 * raw
 
 
-def test_prior_refuses_bad_window_and_ignores_nan():
+def test_prior_skips_radars_without_window_and_ignores_nan():
     with pytest.raises(ValueError):
-        ElevationPrior((0.0, 0.0), SIGMA)
-    with pytest.raises(ValueError):
-        ElevationPrior(WINDOW, 0.0)
-    prior = ElevationPrior(WINDOW, SIGMA)
-    prior.add(np.array([np.nan, -0.1]))
-    assert prior.counts.sum() == 1
+        ElevationPrior([WINDOW], 0.0)
+    prior = ElevationPrior([WINDOW, (0.0, 0.0)], SIGMA)     # radar 1: a 2-D array, no elevation
+    prior.add(np.array([np.nan, -0.1, -0.1, 0.0]), np.array([0, 0, 1, 1]))
+    assert prior.counts[0].sum() == 1 and prior.counts[1].sum() == 0
+    assert np.all(prior.add_and_ratio(np.array([-0.1, 0.0, np.nan, 0.5]), np.array([1, 1, 0, 0])) == 1.0)
+    assert prior.counts.sum() == 1      # NaN, out-of-window and window-less points are not counted
 
 
 def _scan(rng, robot, v, n_per_radar=40):
