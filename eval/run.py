@@ -30,7 +30,7 @@ from mmwave_slam.configs import ConfigError
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.eval import trajectory as tr
 from mmwave_slam.eval.frontend_cache import CACHE_NAME, frontend_hash, save_frontend
-from mmwave_slam.eval.slam_config import SlamConfig, load_slam_config
+from mmwave_slam.eval.slam_config import SlamConfig, load_slam_config, profile_path
 from mmwave_slam.frontend.icp import compose
 from mmwave_slam.io.events import GroundTruthPose, LaserScan, RadarFrame
 from mmwave_slam.io.carmen import match_nearest
@@ -61,35 +61,45 @@ class RunContext:
     log_warnings: list = field(default_factory=list)
     reused_frontend: bool = False
     cpu_s: float | None = None      # process CPU time of the processing loop (s), None when not measured
+    read_cpu_s: float | None = None  # of it: the main thread decoding the log (s)
 
 
 def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot | None = None,
             config: str | Path | SlamConfig | None = None, topic_map: dict | None = None,
             reference: str | Path | None = None, progress: bool = True, max_duration: float | None = None,
-            viz=None) -> dict:
+            viz=None, overrides: tuple[tuple[str, str], ...] = ()) -> dict:
     """Run SLAM over a log and write every output into ``out_dir``; returns the metrics dict.
 
     ``reference``: optional ground truth outside the log (TUM file or CARMEN ``*.gfs.log``);
     ``max_duration`` (s) stops after that much data (a prefix run, reported); ``viz``: an
-    :class:`~mmwave_slam.eval.viz.RerunLogger` (or None) fed every event. Raises ConfigError /
-    LogError for an unusable config, robot or log; damage part-way is reported, not raised.
+    :class:`~mmwave_slam.eval.viz.RerunLogger` (or None) fed every event. ``config`` None: the
+    robot's own profile (``Robot.slam_config``, e.g. slam_lidar.yaml for CARMEN lasers);
+    ``overrides``: dotted keys set on top of it. Raises ConfigError / LogError for an unusable
+    config, robot or log; damage part-way is reported, not raised.
     """
-    cfg = config if isinstance(config, SlamConfig) else load_slam_config(config)
+    if isinstance(config, SlamConfig):
+        cfg = config
+    elif config is not None:
+        cfg = load_slam_config(config, overrides)   # a bad config fails before the log is read
     log = open_log(log_path, robot, topic_map, recover=True)
     if log.robot is None:
         raise ConfigError(f"{log_path}: the log names no robot; pass --robot NAME|PATH")
+    if config is None:
+        cfg = load_slam_config(profile_path(log.robot), overrides)
     pipe = SlamPipeline(log.robot, cfg, np.random.default_rng(cfg.pipeline.seed))
     smap = SlamMap(cfg.mapping).attach(pipe)
     if viz is not None:
         viz.attach(pipe, smap)
     scan_sensor = _scan_sensor(log)
-    gt, scan_t, n, t_end = [], [], 0, log.start_s
-    stop = log.start_s + max_duration if max_duration is not None else np.inf
-    events = log.event_list
+    gt, scan_t, n, t0, t_end, cut = [], [], 0, None, 0.0, False
     start, cpu_start = time.perf_counter(), time.process_time()
-    bar = _bar(len(events), progress)
+    bar = _bar(log.total if log.in_memory is None else len(log.in_memory), progress)
+    events = _TimedIterator(log.events())   # streamed: a bag's events are decoded as they are consumed
     for event in events:
-        if event.t > stop:
+        if t0 is None:
+            t0 = event.t
+        if max_duration is not None and event.t > t0 + max_duration:
+            cut = True
             break
         n += 1
         t_end = event.t
@@ -106,16 +116,17 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
     if bar is not None:
         bar.close()
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
-    frames_t = np.array([f.t for f in pipe.frontend.frames]) if scan_sensor is None else np.array(scan_t)
-    ctx = RunContext(str(log_path), log.format, log.robot, cfg, dict(log.metadata), t_end - log.start_s, wall, n,
+    read_cpu = events.cpu_s
+    frames_t = pipe.frontend.frames.t.copy() if scan_sensor is None else np.array(scan_t)
+    ctx = RunContext(str(log_path), log.format, log.robot, cfg, dict(log.metadata), t_end - (t0 or 0.0), wall, n,
                      frames_t, _odom_at(pipe, frames_t), damage=str(log.damage) if log.damage else None,
-                     log_warnings=list(log.warnings), cpu_s=cpu)
+                     log_warnings=list(log.warnings), cpu_s=cpu - read_cpu, read_cpu_s=read_cpu)
     if gt:
         arr = np.array(gt)
         ctx.gt_t, ctx.gt = arr[:, 0], arr[:, 1:]
     elif reference is not None:
         ctx.gt_t, ctx.gt = read_reference(reference, float(log.metadata.get("ipc_minus_logger_s", 0.0)))
-    if max_duration is not None and n < len(events):
+    if cut:
         ctx.metadata["prefix_of_log_s"] = float(max_duration)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -124,8 +135,29 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
                   {"counts": dict(pipe.frontend.counts), "dropped": pipe.dropped(), "events": n,
                    "duration_s": ctx.duration_s, "frontend_wall_s": wall, "log_format": log.format,
                    "metadata": ctx.metadata, "damage": ctx.damage,
-                   "wheel_calibration": pipe.frontend.calibration.report()})
-    return write_outputs(pipe, smap, ctx, out)
+                   "wheel_calibration": pipe.frontend.calibration.report()}, scan_of=pipe.candidate_scan)
+    try:
+        return write_outputs(pipe, smap, ctx, out)
+    finally:
+        pipe.close()
+
+
+class _TimedIterator:
+    """Wraps an event iterator and sums the CPU time of the calling thread spent inside it (s):
+    decoding the log, kept apart from the pipeline's own CPU in the metrics."""
+
+    def __init__(self, events) -> None:
+        self._it, self.cpu_s = iter(events), 0.0
+
+    def __iter__(self) -> "_TimedIterator":
+        return self
+
+    def __next__(self):
+        t = time.thread_time()
+        try:
+            return next(self._it)
+        finally:
+            self.cpu_s += time.thread_time() - t
 
 
 def write_online_outputs(pipe: SlamPipeline, smap: SlamMap, robot: Robot, cfg: SlamConfig, out: str | Path,
@@ -133,7 +165,7 @@ def write_online_outputs(pipe: SlamPipeline, smap: SlamMap, robot: Robot, cfg: S
     """Finish an online pipeline (the ``live`` runner's sink) and write the outputs of the contract
     for it into ``out``, as ``run`` does for a log; returns the metrics."""
     pipe.finish()
-    frames_t = np.array([f.t for f in pipe.frontend.frames])
+    frames_t = pipe.frontend.frames.t.copy()
     ctx = RunContext(source, "live", robot, cfg, {"source": "live"}, duration_s, wall_s, pipe.events,
                      frames_t, _odom_at(pipe, frames_t))
     out = Path(out)
@@ -160,8 +192,7 @@ def write_outputs(pipe: SlamPipeline, smap: SlamMap, ctx: RunContext, out: Path)
     poses = pipe.final_poses or {}
     keys, kf_t, kf, kf_odom, mismatch = keyframe_arrays(pipe, poses)
     scans_t, scans = attach_to_keyframes(ctx.scan_t, ctx.scan_odom, kf_t, kf, kf_odom)
-    odo_t, odo = _valid(np.array([f.t for f in pipe.frontend.frames]),
-                        np.array([f.odom if f.odom is not None else np.full(3, np.nan) for f in pipe.frontend.frames]))
+    odo_t, odo = _valid(pipe.frontend.frames.t.copy(), pipe.frontend.frames.odom.copy())
     icp_t, icp = icp_trajectory(pipe.frontend.candidates, ctx.config.frontend.icp.fuse_with_wheels)
     written = []
     for name, t, p in (("trajectory", kf_t, kf), ("trajectory_scans", scans_t, scans), ("odometry", odo_t, odo),
@@ -243,8 +274,12 @@ def icp_trajectory(candidates, fused_poses: bool = True) -> tuple[np.ndarray, np
 
 def summary_lines(m: dict) -> list[str]:
     """The one-screen summary of a metrics dict."""
-    lines = [f"log {m['log']} ({m['log_format']}), robot {m['robot']}: {m['duration_s']:.1f} s of data in "
+    over = "".join(f" {k}={v}" for k, v in (m.get("config_overrides") or {}).items())
+    lines = [f"log {m['log']} ({m['log_format']}), robot {m['robot']}, config {Path(str(m.get('config'))).name}{over}: "
+             f"{m['duration_s']:.1f} s of data in "
              f"{m['wall_s']:.1f} s wall (real-time factor {m['real_time_factor']:.2f}), peak RSS {m['peak_rss_mb']:.0f} MB",
+             *([f"CPU: pipeline {m['cpu_s']:.2f} s (real-time factor {m['real_time_factor_cpu']:.1f}), reading the log "
+                f"{m['read_cpu_s']:.2f} s"] if m.get("cpu_s") and m.get("read_cpu_s") is not None else []),
              f"keyframes {m['keyframes']} of {m['candidates']} candidates; loops {m['loops']}",
              f"icp {m['icp']}", f"dropped {m['dropped'] or 'nothing'}"]
     if m.get("damage"):
@@ -334,7 +369,8 @@ def _metrics(pipe: SlamPipeline, ctx: RunContext, kf_t, kf) -> dict:
     loops = pipe.backend.loop_counts()
     icp = {k[4:]: v for k, v in pipe.frontend.counts.items() if k.startswith("icp_")}
     return {"log": ctx.log_path, "log_format": ctx.log_format, "robot": ctx.robot.name,
-            "config": str(ctx.config.path), "metadata": ctx.metadata, "duration_s": ctx.duration_s,
+            "config": str(ctx.config.path),
+            "config_overrides": {k: v for k, v in ctx.config.overrides}, "metadata": ctx.metadata, "duration_s": ctx.duration_s,
             "wall_s": ctx.wall_s, "real_time_factor": ctx.duration_s / ctx.wall_s if ctx.wall_s > 0 else None,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "events": ctx.events, "merged_frames": len(pipe.frontend.frames),
@@ -342,6 +378,7 @@ def _metrics(pipe: SlamPipeline, ctx: RunContext, kf_t, kf) -> dict:
             "loops": {"accepted": loops.get("accepted", 0),
                       "rejected": {k: v for k, v in loops.items() if k != "accepted" and v}, "searches": pipe.backend.loops.searches},
             "cpu_s": ctx.cpu_s, "real_time_factor_cpu": ctx.duration_s / ctx.cpu_s if ctx.cpu_s else None,
+            "read_cpu_s": ctx.read_cpu_s,
             "icp": icp, "latency_ms": pipe.latency(), "latency_amortized_ms": amortized_latency(pipe, ctx.config.frontend.merge.accumulate.scans),
             "dropped": pipe.dropped(),
             "wheel_calibration": (pipe.frontend.calibration.report() if not ctx.reused_frontend else
@@ -365,7 +402,7 @@ def _graph_failures(pipe: SlamPipeline, mismatch: dict) -> dict:
 def amortized_latency(pipe: SlamPipeline, window: int) -> dict:
     """Total latency per merged frame (ms) averaged over consecutive windows of ``window`` frames
     (the keyframe work spread over the frames of its candidate): p50 / p99 / max of the window means."""
-    ms = np.array([sum(f.latency.get(s, 0.0) for s in STAGES) for f in pipe.frontend.frames])
+    ms = sum(pipe.frontend.frames.latency_ms(s) for s in STAGES) if len(pipe.frontend.frames) else np.zeros(0)
     n = len(ms) // window
     if n == 0:
         return {"windows": 0, "window_frames": window}
