@@ -38,7 +38,8 @@ backend:
       # "Wheel calibration"): radar ICP steps underestimate the forward motion by 2-8 % even where
       # well constrained (specular wall returns travel with the robot), so they are off for the
       # translation; ICP yaw is within 0.3 % of the truth; Doppler forward speed within 0.35 %,
-      # Doppler yaw rate 1.4 % low (small lever arms), so off for the yaw.
+      # Doppler yaw rate 1.4 % low (small lever arms), so off for the yaw. (The 0.35 % was the
+      # elevation-window bias, now modelled: doppler_elevation_sigma below.)
       icp_translation: false
       icp_yaw: true
       doppler_translation: true
@@ -55,16 +56,24 @@ backend:
       min_speed: 0.1             # m/s
       min_yaw_rate: 0.2          # rad/s
       doppler_sigma_floor: [0.01, 0.02]        # m/s, rad/s
+      # Elevation noise of the radars (rad), for the Doppler speed's elevation-window bias
+      # (backend/doppler_scale.py): the simulator's elevation_noise (configs/sim.yaml: the IWR1843AOP
+      # measures elevation with 2 antenna rows, so it is poor); 0 = not modelled. Measured (200 s corridor
+      # seed 1): k_t 1.0033 -> 1.0082 (true 1.008), docs/backend.md "Doppler elevation bias".
+      doppler_elevation_sigma: 0.05
       gate_chi2_2dof: 9.21       # chi2(2) 99 %
       gate_chi2_1dof: 6.63       # chi2(1) 99 %
       # The stated ICP / Doppler covariances are conservative (measured variance factors ~0.1 / ~0.6);
       # after min_samples the a posteriori variance factor rescales them, never below this floor.
       min_variance_factor: 0.01
       # A scale is applied once 1-sigma < 0.3 % (translation; well below the 0.8 % it has to remove)
-      # or 0.6 % (yaw; the simulated yaw error is 2.3 %) after 30 accepted samples; |k - 1| > 0.2 is
-      # never applied (a mis-configured robot, not wear).
+      # or 1 % (yaw; the simulated yaw error is 2.3 %: applying the estimate lowers the expected yaw
+      # error once its sigma is below the error it removes) after 30 accepted samples; |k - 1| > 0.2 is
+      # never applied (a mis-configured robot, not wear). Yaw 0.6 % -> 1 %: applied from ~87 s instead
+      # of ~164 s on the 200 s corridor, ATE 0.051 -> 0.035 m (seeds 2/3: 0.071/0.079 -> 0.050/0.051 m;
+      # docs/backend.md "Wheel calibration"; before the Doppler elevation model it gave no gain).
       confident_sigma: 0.003
-      yaw_confident_sigma: 0.006
+      yaw_confident_sigma: 0.01
       min_samples: 30
       max_deviation: 0.2
   optimize:
