@@ -34,7 +34,6 @@ from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph
 from mmwave_slam.backend.keyframes import Keyframe
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.place_recognition import PlaceDatabase
-from mmwave_slam.frontend.geometry import se2, transform_xy
 from mmwave_slam.frontend.icp import compose, line_normals, point_to_line_covariance
 
 #: Outcomes of a candidate.
@@ -90,16 +89,17 @@ def _transform(source_xy: np.ndarray, poses: np.ndarray) -> np.ndarray:
 def _residuals(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float):
     """For each pose (S, 3): scan points in the target frame (S, N, 2), partner index, on-line mask,
     point-to-line residual (0 off lines), per-point error (line residual, else point distance,
-    capped at the gate), found mask; one KD-tree query for all poses."""
+    capped at the gate), found mask, partner normals (S, N, 2); one KD-tree query for all poses."""
     world = _transform(source_xy, poses)
     dist, idx = target.tree.query(world.reshape(-1, 2), distance_upper_bound=gate)
     dist, idx = dist.reshape(world.shape[:2]), idx.reshape(world.shape[:2])
     found = np.isfinite(dist)
     safe = np.minimum(idx, len(target.xy) - 1)
     line = found & target.on_line[safe]
-    resid = np.where(line, np.einsum("snd,snd->sn", target.normals[safe], world - target.xy[safe]), 0.0)
+    normals = target.normals[safe]
+    resid = np.where(line, np.einsum("snd,snd->sn", normals, world - target.xy[safe]), 0.0)
     err = np.where(line, np.abs(resid), np.where(found, dist, gate))
-    return world, safe, line, resid, np.minimum(err, gate), found
+    return world, safe, line, resid, np.minimum(err, gate), found, normals
 
 
 def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, iterations: int,
@@ -113,8 +113,7 @@ def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, ite
     for _ in range(iterations):
         if not active.any():
             break
-        world, idx, line, resid, _, _ = _residuals(source_xy, target, poses[active], cfg.max_correspondence)
-        n = target.normals[idx]
+        world, _, line, resid, _, _, n = _residuals(source_xy, target, poses[active], cfg.max_correspondence)
         lever = world - poses[active, None, :2]
         jac = np.stack([n[..., 0], n[..., 1], -n[..., 0] * lever[..., 1] + n[..., 1] * lever[..., 0]], axis=-1)
         w = np.where(line, (s2 / (s2 + resid ** 2)) ** 2, 0.0)
@@ -135,7 +134,7 @@ def _scores(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: flo
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per pose (S, 3): fitness (share of points with a partner within ``gate``), RMSE (m) of their
     errors, score (truncated mean squared error, m^2)."""
-    _, _, _, _, err, found = _residuals(source_xy, target, poses, gate)
+    _, _, _, _, err, found, _ = _residuals(source_xy, target, poses, gate)
     if err.shape[1] == 0:
         return np.zeros(len(poses)), np.full(len(poses), np.nan), np.full(len(poses), gate ** 2)
     n = found.sum(axis=1)
@@ -180,7 +179,7 @@ def covariance(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cfg: Lo
                ) -> np.ndarray:
     """Covariance (target frame, m^2 / rad^2) of the registered pose from the point-to-line Hessian
     of its correspondences (:func:`~mmwave_slam.frontend.icp.point_to_line_covariance`) + ``sigma_floor``."""
-    world, idx, line, _, _, _ = _residuals(source_xy, target, np.asarray(pose)[None], cfg.max_correspondence)
+    world, idx, line, _, _, _, _ = _residuals(source_xy, target, np.asarray(pose)[None], cfg.max_correspondence)
     world, idx, line = world[0], idx[0], line[0]
     floor = np.diag(np.square(cfg.sigma_floor))
     if line.sum() < 3:
@@ -275,6 +274,9 @@ class LoopCloser:
         self.target_builds = 0
         self._travelled: list[float] = []
         self._targets: OrderedDict[int, _Target] = OrderedDict()
+        # planar points of the newest keyframes read through ``stored_xy`` (the windows of
+        # add_keyframe / search: 2 x submap_keyframes + 1 of them, LRU)
+        self._xy_cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._next_search = 0
         #: planar points (N, 2) of a keyframe whose ``xy`` was released (set by the pipeline's store)
         self.stored_xy: Callable[[int], np.ndarray] | None = None
@@ -282,10 +284,16 @@ class LoopCloser:
     def keyframe_xy(self, key: int) -> np.ndarray:
         """Planar points (N, 2) of keyframe ``key`` in its frame: its ``xy``, else from ``stored_xy``."""
         xy = self.keyframes[key].xy
-        if xy is None:
-            if self.stored_xy is None:
-                raise KeyError(f"keyframe {key} has no points in memory and the loop closer no store")
-            xy = self.stored_xy(key)
+        if xy is not None:
+            return xy
+        if key in self._xy_cache:
+            self._xy_cache.move_to_end(key)
+            return self._xy_cache[key]
+        if self.stored_xy is None:
+            raise KeyError(f"keyframe {key} has no points in memory and the loop closer no store")
+        xy = self._xy_cache[key] = self.stored_xy(key)
+        if len(self._xy_cache) > 2 * self.config.submap_keyframes + 1:
+            self._xy_cache.popitem(last=False)
         return xy
 
     def add_keyframe(self, kf: Keyframe) -> None:
@@ -355,9 +363,13 @@ class LoopCloser:
             poses = np.array([self.keyframes[k].odom for k in keys])
         else:
             poses = self.graph.poses()[keys]
-        ref = poses[keys.index(frame)]
-        parts = [transform_xy(se2(relative_pose(ref, p)), self.keyframe_xy(k)) for k, p in zip(keys, poses)]
-        return downsample(np.concatenate(parts), self.config.voxel_size) if parts else np.zeros((0, 2))
+        if not keys:
+            return np.zeros((0, 2))
+        rel = relative_pose(poses[keys.index(frame)], poses)      # (K, 3), all in one call
+        c, s = np.cos(rel[:, 2]), np.sin(rel[:, 2])
+        rot = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=1)   # (K, 2, 2)
+        parts = [self.keyframe_xy(k) @ r.T + t for k, r, t in zip(keys, rot, rel[:, :2])]
+        return downsample(np.concatenate(parts), self.config.voxel_size)
 
     def _target(self, key: int) -> _Target | None:
         """The cached registration target of keyframe ``key``'s submap (None: too few points)."""
