@@ -205,3 +205,32 @@ def test_degenerate_corridor_match_is_inflated_along_the_axis():
     assert inflated is cov                                              # off: unchanged
     reason, *_ = verify(source, walls, np.array([[0.0, 0.0, 0.0]]), cfg.model_copy(update={"min_degeneracy_ratio": 0.05}))
     assert reason == "degenerate"
+
+
+def test_local_cloud_matches_per_keyframe_transform_and_reads_each_stored_scan_once():
+    """The batched ``_join`` gives the per-keyframe se2 transform's points bit for bit, and the LRU of
+    stored points makes the add_keyframe windows read each keyframe's store once."""
+    from mmwave_slam.backend.keyframes import Keyframe
+    from mmwave_slam.backend.loop_closure import LoopCloser, downsample
+    from mmwave_slam.frontend.geometry import se2, transform_xy
+
+    rng = np.random.default_rng(3)
+    cfg = LoopClosureConfig()
+    scans = [rng.uniform(-4.0, 4.0, (80, 2)) for _ in range(20)]
+    odom = np.cumsum(np.column_stack([np.full(20, 0.3), rng.normal(0, 0.05, 20), rng.normal(0, 0.1, 20)]), axis=0)
+    reads: list[int] = []
+    closer = LoopCloser(graph=None, config=cfg)
+    closer.stored_xy = lambda key: reads.append(key) or scans[key]
+    for key in range(20):
+        kf = Keyframe(key, float(key), odom[key], travelled=0.3 * key)
+        kf.xy = None                                   # released, as the pipeline does after delivery
+        closer.add_keyframe(kf)
+    assert sorted(reads) == list(range(20))            # each store read once across 20 windows of 7
+    key = 15
+    keys = range(key - cfg.submap_keyframes, key + 1)
+    expected = downsample(np.concatenate([transform_xy(se2(relative_pose(odom[key], odom[k])), scans[k])
+                                          for k in keys]), cfg.voxel_size)
+    np.testing.assert_array_equal(closer.local_cloud(key, odometry=True), expected)
+    closer.stored_xy = None                           # keyframe 0 left the LRU: no store -> clear error
+    with pytest.raises(KeyError):
+        closer.keyframe_xy(0)
