@@ -162,7 +162,7 @@ def _record_then(sig: int, path: Path, n_wait: int) -> int:
             if last >= n_wait:
                 break
         proc.send_signal(sig)
-        proc.wait(timeout=20)
+        proc.wait(timeout=60)   # finalizing is quick; slack for a loaded machine
     finally:
         if proc.poll() is None:
             proc.kill()
