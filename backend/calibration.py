@@ -113,10 +113,11 @@ class WheelCalibration:
                 self._add(self.yaw, w[2:], icp[2:], ci[2:, 2:] + self._floor[2:, 2:], cw[2:, 2:],
                           cfg.gate_chi2_1dof, t)
 
-    def update_velocity(self, wheel_velocity, wheel_cov, doppler, doppler_cov, t: float) -> None:
+    def update_velocity(self, wheel_velocity, wheel_cov, doppler, doppler_cov, t: float, yaw: bool = True) -> None:
         """Use one Doppler ego-motion solve: ``doppler`` (v m/s, w rad/s) of ``base_link`` with its
         2 x 2 covariance, ``wheel_velocity`` the RAW wheel (v, w) over the same frames with its
-        covariance, ``t`` the scan time (s). Forward speed feeds ``k_t``, yaw rate ``k_yaw``."""
+        covariance, ``t`` the scan time (s). Forward speed feeds ``k_t``, yaw rate ``k_yaw`` (never with
+        ``yaw=False``: a speed-only solve whose w is the wheels' own)."""
         cfg = self.config
         if not cfg.enabled:
             return
@@ -129,7 +130,7 @@ class WheelCalibration:
         floor = np.square(np.asarray(cfg.doppler_sigma_floor, dtype=np.float64))
         if cfg.doppler_translation and abs(w[0]) >= cfg.min_speed:
             self._add(self.translation, w[:1], d[:1], cd[:1, :1] + floor[0], cw[:1, :1], cfg.gate_chi2_1dof, t)
-        if cfg.estimate_yaw and cfg.doppler_yaw and abs(w[1]) >= cfg.min_yaw_rate:
+        if yaw and cfg.estimate_yaw and cfg.doppler_yaw and abs(w[1]) >= cfg.min_yaw_rate:
             self._add(self.yaw, w[1:], d[1:], cd[1:, 1:] + floor[1], cw[1:, 1:], cfg.gate_chi2_1dof, t)
 
     def _add(self, s: ScaleState, w: np.ndarray, meas: np.ndarray, meas_cov: np.ndarray, wheel_cov: np.ndarray,

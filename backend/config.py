@@ -35,6 +35,8 @@ class WheelCalibrationConfig(Strict):
     icp_yaw: bool = Field(True, description="ICP steps measure the yaw scale")
     doppler_translation: bool = Field(True, description="Doppler forward speeds measure the translation scale")
     doppler_yaw: bool = Field(False, description="Doppler yaw rates measure the yaw scale")
+    doppler_speed_only: bool = Field(True, description="when the joint (v, w) Doppler solve is refused, solve v alone "
+                                     "with w held at the wheel yaw rate (one radar, short lever arm)")
     min_variance_factor: float = Field(0.01, gt=0, description="floor of the a posteriori variance factor")
     min_translation: float = Field(0.02, ge=0, description="m of wheel travel an ICP step needs to be used")
     min_rotation: float = Field(0.02, ge=0, description="rad of wheel yaw an ICP step needs for the yaw scale")

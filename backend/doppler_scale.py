@@ -16,15 +16,23 @@ one iteration per scan). Each point's horizontal direction is then scaled by
 ``E[cos el | e_m] / cos(e_m)`` and (v, w) re-solved by least squares over the Doppler fit's inliers.
 Angles in rad in each radar's mounting frame (elevation above its x-y plane); directions and lever
 arms in ``base_link``.
+
+One radar with a short lever arm (turtlebot3_1radar: 0.07 m) cannot observe the yaw rate: the ``w`` column
+of the design is ``lever x dy`` (< 0.07), so the joint (v, w) solve is refused for its angular spread on
+every scan. :func:`speed_given_yaw_rate` then solves ``v`` alone with ``w`` held at the wheels' yaw rate
+(its error enters ``v`` only through that lever arm, and is carried into the variance).
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 from scipy.special import ndtr
 
 from mmwave_slam.configs.robot import Robot
-from mmwave_slam.frontend.doppler import DopplerFit, ego_design, unit_directions
+from mmwave_slam.frontend.config import DopplerConfig
+from mmwave_slam.frontend.doppler import DopplerFit, _gates, ego_design, robust_linear_fit, unit_directions
 from mmwave_slam.frontend.scan import MergedScan
 
 # Numerical resolution of the deconvolution (not tunables): the grid (10 mrad) and histogram (5 mrad)
@@ -110,9 +118,10 @@ class DopplerSpeed:
         self.levers = np.array([e[:3, 3] for e in ext]).reshape(-1, 3)
         self.prior = ElevationPrior([robot.radar_model(r.name).elevation_fov_rad for r in robot.radars], sigma)
 
-    def speed(self, scan: MergedScan, fit: DopplerFit) -> np.ndarray | None:
+    def speed(self, scan: MergedScan, fit: DopplerFit, yaw_rate: float | None = None) -> np.ndarray | None:
         """(v m/s, w rad/s) re-solved over ``fit.inliers`` with the corrected directions; None when the
-        fit was refused or fewer than 3 inliers have a direction."""
+        fit was refused or fewer than 3 inliers have a direction. With ``yaw_rate`` (rad/s; ``fit`` from
+        :func:`speed_given_yaw_rate`) only ``v`` is re-solved and ``w`` is returned as given."""
         if not fit.ok:
             return None
         dirs = unit_directions(scan.points - scan.origin)
@@ -124,8 +133,31 @@ class DopplerSpeed:
         e_m = np.arcsin(np.minimum(np.maximum(in_radar_z, -1.0), 1.0))
         dirs[:, :2] *= self.prior.add_and_ratio(e_m, radar)[:, None]
         a = ego_design(dirs, self.levers[radar], lateral=len(fit.params) > 2)
+        b = scan.doppler[use]
+        if yaw_rate is not None:
+            b, a = b - a[:, 1] * yaw_rate, a[:, :1]
         try:
-            sol = np.linalg.solve(a.T @ a, a.T @ scan.doppler[use])
+            sol = np.linalg.solve(a.T @ a, a.T @ b)
         except np.linalg.LinAlgError:      # degenerate geometry (the fit itself checks its spread)
             return None
+        if yaw_rate is not None:
+            sol = np.array([sol[0], yaw_rate])
         return sol[:2] if np.isfinite(sol).all() else None
+
+
+def speed_given_yaw_rate(scan: MergedScan, levers: np.ndarray, resolutions: np.ndarray, yaw_rate: float,
+                         yaw_rate_var: float, cfg: DopplerConfig, rng: np.random.Generator) -> DopplerFit:
+    """Forward speed ``v`` (m/s) of ``base_link`` alone, by the same RANSAC + least squares as the joint
+    solve, with the yaw rate held at ``yaw_rate`` (rad/s, variance ``yaw_rate_var``; the wheels'):
+    ``v_r + a_w w = a_v v``. ``levers`` (R, 3) m and ``resolutions`` (R,) m/s per radar. The fit's
+    ``params`` is ``(v,)``, its 1 x 1 covariance includes ``yaw_rate_var`` through the lever arm."""
+    dirs = unit_directions(scan.points - scan.origin)
+    dirs[scan.synthetic] = np.nan
+    a = ego_design(dirs, np.asarray(levers, dtype=np.float64).reshape(-1, 3)[scan.radar], lateral=False)
+    b = scan.doppler - a[:, 1] * yaw_rate
+    fit = robust_linear_fit(a[:, :1], b, *_gates(np.asarray(resolutions)[scan.radar], len(b), cfg), cfg, rng)
+    if not fit.ok:
+        return fit
+    a_in = a[fit.inliers]
+    gain = float(a_in[:, 0] @ a_in[:, 1] / (a_in[:, 0] @ a_in[:, 0]))   # dv / dw of the least squares
+    return replace(fit, covariance=fit.covariance + gain ** 2 * yaw_rate_var)

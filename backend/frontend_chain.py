@@ -22,7 +22,7 @@ import numpy as np
 from mmwave_slam.backend.calibration import WheelCalibration
 from mmwave_slam.backend.candidates import Candidate, FrameRecord, FrameTable, PoseOdometry, PoseOdometryConfig, laser_to_scan
 from mmwave_slam.backend.config import KinematicsConfig
-from mmwave_slam.backend.doppler_scale import DopplerSpeed
+from mmwave_slam.backend.doppler_scale import DopplerSpeed, speed_given_yaw_rate
 from mmwave_slam.backend.kinematics import WheelOdometry
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import FrontendConfig
@@ -56,6 +56,7 @@ class FrontendChain:
         self.calibration = WheelCalibration(kinematics.calibration)
         self.lasers = {s.name: (s.mount.matrix(), s.range_window) for s in robot.lasers}
         self.resolutions = radar_resolutions(robot, config.doppler) if robot.radars else np.zeros(0)
+        self.levers = np.array([robot.extrinsic(r.name)[:3, 3] for r in robot.radars]).reshape(-1, 3)
         sigma = kinematics.calibration.doppler_elevation_sigma
         self.doppler_speed = DopplerSpeed(robot, sigma) if robot.radars and sigma > 0 else None
         self.candidates: list[Candidate] = []
@@ -148,29 +149,44 @@ class FrontendChain:
             return scan
         fit = ego_motion_from_scan(scan, self.robot, self.config.doppler, self.rng, self.resolutions)
         self.counts["doppler_ok" if fit.ok else "doppler_refused"] += 1
+        self._calibrate_with_doppler(scan, fit)
         if not fit.ok:
             return scan
         self.counts["doppler_moving_points"] += int(fit.moving.sum())
-        self._calibrate_with_doppler(scan, fit)
         return flag_moving(scan, fit)
 
     def _calibrate_with_doppler(self, scan: MergedScan, fit) -> None:
         """Feed the Doppler (v, w) of the merge period ending at ``scan.t`` and the raw wheel (v, w) over
         the same period to the wheel calibration; the Doppler speed is the elevation-corrected one
-        (backend/doppler_scale.py) when the calibration will use it as a forward-speed sample."""
+        (backend/doppler_scale.py) when the calibration will use it as a forward-speed sample. A refused
+        joint solve (one radar: yaw rate unobservable) gives a speed-only sample with w = the wheels'."""
         period, cal = self.config.merge.period, self.calibration.config
+        wants_speed = cal.enabled and cal.doppler_translation
+        if not fit.ok and not (wants_speed and cal.doppler_speed_only):
+            return
         try:
             inc, inc_cov = self.odometry.increment_with_covariance(scan.t - period, scan.t)
         except ValueError:
             return
         wheel = np.array([np.hypot(inc[0], inc[1]) * np.sign(inc[0]), inc[2]]) / period
         wheel_cov = inc_cov[np.ix_([0, 2], [0, 2])] / period ** 2
-        params = fit.params
-        if (self.doppler_speed is not None and cal.enabled and cal.doppler_translation
-                and abs(wheel[0]) >= cal.min_speed):
-            speed = self.doppler_speed.speed(scan, fit)
+        moving = wants_speed and abs(wheel[0]) >= cal.min_speed
+        yaw_rate = None
+        if not fit.ok:
+            if not moving:
+                return
+            yaw_rate = float(wheel[1])
+            fit = speed_given_yaw_rate(scan, self.levers, self.resolutions, yaw_rate, float(wheel_cov[1, 1]),
+                                       self.config.doppler, self.rng)
+            self.counts["doppler_speed_only_ok" if fit.ok else "doppler_speed_only_refused"] += 1
+            if not fit.ok:
+                return
+        params = fit.params if yaw_rate is None else np.array([fit.params[0], yaw_rate])
+        cov = fit.covariance[:2, :2] if yaw_rate is None else np.diag([fit.covariance[0, 0], wheel_cov[1, 1]])
+        if self.doppler_speed is not None and moving:
+            speed = self.doppler_speed.speed(scan, fit, yaw_rate)
             params = params if speed is None else speed
-        self.calibration.update_velocity(wheel, wheel_cov, params[:2], fit.covariance[:2, :2], scan.t)
+        self.calibration.update_velocity(wheel, wheel_cov, params[:2], cov, scan.t, yaw=yaw_rate is None)
 
     def _candidate(self, scan: MergedScan, frame: int | None) -> list[Candidate]:
         try:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mmwave_slam.backend.doppler_scale import DopplerSpeed, ElevationPrior
+from mmwave_slam.backend.doppler_scale import DopplerSpeed, ElevationPrior, speed_given_yaw_rate
 from mmwave_slam.configs.robot import load_robot
 from mmwave_slam.frontend.config import DopplerConfig
 from mmwave_slam.frontend.doppler import ego_motion_from_scan
@@ -13,12 +13,12 @@ WINDOW = (-0.2618, 0.0)     # rad, the thesis chirp's aoaFovCfg elevation window
 SIGMA = 0.05                # rad, elevation noise
 
 
-def _edge_elevations(rng, n, share_low=0.6):
+def _edge_elevations(rng, n, share_low=0.6, window=WINDOW):
     """True elevations piled up at the window's edges (as on the corridor), measured with noise and
     kept only inside the window (the TI aoaFovCfg filter): returns (true, measured)."""
-    true = np.where(rng.random(6 * n + 20) < share_low, WINDOW[0], WINDOW[1])
+    true = np.where(rng.random(6 * n + 20) < share_low, window[0], window[1])
     meas = true + rng.normal(0.0, SIGMA, len(true))
-    keep = (meas >= WINDOW[0]) & (meas <= WINDOW[1])
+    keep = (meas >= window[0]) & (meas <= window[1])
     return true[keep][:n], meas[keep][:n]
 
 
@@ -97,3 +97,54 @@ def test_refused_fit_gives_no_speed():
     fit = ego_motion_from_scan(scan, robot, DopplerConfig(), rng)
     assert not fit.ok
     assert DopplerSpeed(robot, SIGMA).speed(scan, fit) is None
+
+
+def _one_radar_scan(rng, robot, v, w, n=60):
+    """A scan of static points seen by the single front radar while the base drives at (v m/s, w rad/s)."""
+    ext = robot.extrinsic(robot.radars[0].name)
+    true, meas = _edge_elevations(rng, n, window=robot.radar_model(robot.radars[0].name).elevation_fov_rad)
+    az = rng.uniform(-1.0, 1.0, n)
+    rng_m = rng.uniform(1.0, 3.5, n)
+    d_true = np.column_stack([np.cos(true) * np.cos(az), np.cos(true) * np.sin(az), np.sin(true)]) @ ext[:3, :3].T
+    d_meas = np.column_stack([np.cos(meas) * np.cos(az), np.cos(meas) * np.sin(az), np.sin(meas)]) @ ext[:3, :3].T
+    lever = ext[:3, 3]
+    v_sensor = np.array([v - w * lever[1], w * lever[0], 0.0])
+    dop = -(d_true @ v_sensor) + rng.normal(0.0, 0.01, n)
+    return MergedScan(0.0, lever + rng_m[:, None] * d_meas, np.broadcast_to(lever, (n, 3)).copy(),
+                      np.zeros(n, int), dop, np.zeros(n))
+
+
+def test_one_radar_speed_with_the_wheel_yaw_rate():
+    """turtlebot3_1radar (lever arm 0.07 m): the joint (v, w) solve is refused for its spread on every
+    scan; v alone with w held at the wheels' rate is recovered, a wrong w moves it only through the
+    lever arm, and the elevation correction applies to it as to the joint solve."""
+    robot = load_robot("turtlebot3_1radar")
+    cfg = DopplerConfig()
+    rng = np.random.default_rng(11)
+    levers = np.array([robot.extrinsic(r.name)[:3, 3] for r in robot.radars])
+    res = np.array([robot.radar_model(r.name).velocity_resolution_mps for r in robot.radars])
+    model = DopplerSpeed(robot, SIGMA)
+    plain, fixed, wrong_w = [], [], []
+    for _ in range(300):
+        scan = _one_radar_scan(rng, robot, 0.2, 0.5)
+        joint = ego_motion_from_scan(scan, robot, cfg, rng)
+        assert not joint.ok and "spread" in joint.reason
+        fit = speed_given_yaw_rate(scan, levers, res, 0.5, 1e-4, cfg, rng)
+        assert fit.ok and fit.params.shape == (1,)
+        assert fit.covariance[0, 0] > 0
+        plain.append(fit.params[0])
+        fixed.append(model.speed(scan, fit, 0.5)[0])
+        wrong_w.append(speed_given_yaw_rate(scan, levers, res, 0.55, 1e-4, cfg, rng).params[0])
+    assert model.speed(scan, fit, 0.5)[1] == 0.5            # w is returned as given
+    plain, fixed, wrong_w = np.mean(plain[100:]), np.mean(fixed[100:]), np.mean(wrong_w[100:])
+    assert abs(plain / 0.2 - 1.0) > 2e-3                    # the elevation-window bias, as with 3 radars
+    assert fixed / 0.2 == pytest.approx(1.0, abs=1e-3)
+    assert abs(wrong_w - plain) < 3e-3                      # 10 % yaw-rate error: < 1.5 % of v (lever 0.07 m)
+
+
+def test_speed_only_fit_refuses_too_few_points():
+    robot = load_robot("turtlebot3_1radar")
+    rng = np.random.default_rng(2)
+    scan = _one_radar_scan(rng, robot, 0.2, 0.0, n=3)
+    fit = speed_given_yaw_rate(scan, np.zeros((1, 3)), np.array([0.1]), 0.0, 0.0, DopplerConfig(), rng)
+    assert not fit.ok and "too few" in fit.reason
