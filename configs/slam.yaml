@@ -44,6 +44,11 @@ backend:
       icp_yaw: true
       doppler_translation: true
       doppler_yaw: false
+      # One radar with a short lever arm (turtlebot3_1radar, 0.07 m) cannot observe the yaw rate, so
+      # the joint (v, w) Doppler solve is refused on every scan (spread < frontend.doppler.min_spread);
+      # true: then solve v alone with w held at the wheel yaw rate (lab_room 120 s: 0 -> 851 k_t
+      # samples, k_t 1.0087 +- 0.006, true 1.008; docs/backend.md "One radar").
+      doppler_speed_only: true
       # ICP steps: enough motion, and ICP constrained along it (the corridor axis sits at the 1 m^2
       # cap of frontend.icp.max_variance, the yaw cap at 0.1 rad^2).
       min_translation: 0.02      # m
