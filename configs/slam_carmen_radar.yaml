@@ -43,11 +43,17 @@ backend:
       # "Wheel calibration"): radar ICP steps underestimate the forward motion by 2-8 % even where
       # well constrained (specular wall returns travel with the robot), so they are off for the
       # translation; ICP yaw is within 0.3 % of the truth; Doppler forward speed within 0.35 %,
-      # Doppler yaw rate 1.4 % low (small lever arms), so off for the yaw.
+      # Doppler yaw rate 1.4 % low (small lever arms), so off for the yaw. (The 0.35 % was the
+      # elevation-window bias, now modelled: doppler_elevation_sigma below.)
       icp_translation: false
       icp_yaw: true
       doppler_translation: true
       doppler_yaw: false
+      # One radar with a short lever arm (turtlebot3_1radar, 0.07 m) cannot observe the yaw rate, so
+      # the joint (v, w) Doppler solve is refused on every scan (spread < frontend.doppler.min_spread);
+      # true: then solve v alone with w held at the wheel yaw rate (lab_room 120 s: 0 -> 851 k_t
+      # samples, k_t 1.0087 +- 0.006, true 1.008; docs/backend.md "One radar").
+      doppler_speed_only: true
       # ICP steps: enough motion, and ICP constrained along it (the corridor axis sits at the 1 m^2
       # cap of frontend.icp.max_variance, the yaw cap at 0.1 rad^2).
       min_translation: 0.02      # m
@@ -60,16 +66,24 @@ backend:
       min_speed: 0.1             # m/s
       min_yaw_rate: 0.2          # rad/s
       doppler_sigma_floor: [0.01, 0.02]        # m/s, rad/s
+      # Elevation noise of the radars (rad), for the Doppler speed's elevation-window bias
+      # (backend/doppler_scale.py): the simulator's elevation_noise (configs/sim.yaml: the IWR1843AOP
+      # measures elevation with 2 antenna rows, so it is poor); 0 = not modelled. Measured (200 s corridor
+      # seed 1): k_t 1.0033 -> 1.0082 (true 1.008), docs/backend.md "Doppler elevation bias".
+      doppler_elevation_sigma: 0.05
       gate_chi2_2dof: 9.21       # chi2(2) 99 %
       gate_chi2_1dof: 6.63       # chi2(1) 99 %
       # The stated ICP / Doppler covariances are conservative (measured variance factors ~0.1 / ~0.6);
       # after min_samples the a posteriori variance factor rescales them, never below this floor.
       min_variance_factor: 0.01
       # A scale is applied once 1-sigma < 0.3 % (translation; well below the 0.8 % it has to remove)
-      # or 0.6 % (yaw; the simulated yaw error is 2.3 %) after 30 accepted samples; |k - 1| > 0.2 is
-      # never applied (a mis-configured robot, not wear).
+      # or 1 % (yaw; the simulated yaw error is 2.3 %: applying the estimate lowers the expected yaw
+      # error once its sigma is below the error it removes) after 30 accepted samples; |k - 1| > 0.2 is
+      # never applied (a mis-configured robot, not wear). Yaw 0.6 % -> 1 %: applied from ~87 s instead
+      # of ~164 s on the 200 s corridor, ATE 0.051 -> 0.035 m (seeds 2/3: 0.071/0.079 -> 0.050/0.051 m;
+      # docs/backend.md "Wheel calibration"; before the Doppler elevation model it gave no gain).
       confident_sigma: 0.003
-      yaw_confident_sigma: 0.006
+      yaw_confident_sigma: 0.01
       min_samples: 30
       max_deviation: 0.2
   optimize:
@@ -159,6 +173,10 @@ backend:
     # refine_starts best others continue to max_iterations (all starts in one vectorized KD query).
     coarse_iterations: 4
     refine_starts: 2
+    # A start stops when its step is below this (kiss-icp's default, as frontend.icp.convergence). 1e-5
+    # ran most refined starts to max_iterations; 1e-4 gives the same 114 verdicts on the 200 s corridor
+    # with accepted poses within 3.3 mm and ~18 % less verification CPU (docs/performance.md).
+    convergence: 1.0e-4
     # Corridor aliasing: the along-corridor information of a match is weak. Below degenerate_ratio
     # (weakest / strongest eigenvalue of the x, y information) the weak direction's variance is raised
     # to weak_variance m^2 (the loop then fixes only the cross-corridor offset and yaw); below
@@ -204,7 +222,14 @@ frontend:
     min_inlier_ratio: 0.4      # share of scan points within max_correspondence of the map
     gate_chi2: 16.27           # chi2(3 dof) 99.9 %: ICP vs wheel (and Doppler) increment
     gate_floor: [0.05, 0.05, 0.02]  # m, m, rad added in quadrature to the gate covariance
-    fuse_with_wheels: true     # scans enter the local map at the ICP+wheel information-weighted pose
+    # true: scans enter the local map at the ICP+wheel information-weighted pose (the graph then
+    # adds the wheels again as their own factor); false: at the ICP-only pose, so the raw ICP deltas
+    # chain and the wheels are counted once. Measured (docs/pipeline.md "Known limits"): ATE
+    # true -> false corridor 200 s 0.060 -> 0.066 m, lab_room 30 s 0.022 -> 0.032, lab_room 60 s
+    # 0.103 -> 0.090, Intel 200 s (slam_lidar.yaml) 0.140 -> 0.081 m. For the sparse radar the fused
+    # pose is kept (better on the thesis corridor; with false, corridor aliasing let a 3.2 m-wrong
+    # scan-context loop through: tests/test_loop_closure.py); the lidar profile uses false.
+    fuse_with_wheels: true
   doppler:
     # Doppler ego-velocity and moving-point rejection (frontend/doppler.py; docs/frontend.md
     # "Doppler ego-velocity"). Model: a static point's radial velocity is v_r = -(d . v_sensor),
@@ -295,4 +320,6 @@ pipeline:
   seed: 0                        # numpy Generator seed of the run (Doppler RANSAC, upsampler noise)
   # Keyframes whose graph update + loop search may still run on the worker thread (joined at a fixed
   # point, so results are identical to 0 = synchronous; docs/performance.md "keyframe worker").
-  keyframe_lag: 1
+  # 3: a long loop search no longer makes the next keyframe's frame wait at the join (measured on the
+  # 200 s corridor, docs/performance.md "Frame path off the backend"); 1 joined before the next keyframe.
+  keyframe_lag: 3
