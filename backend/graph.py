@@ -79,8 +79,10 @@ def as_array(p: gtsam.Pose2) -> np.ndarray:
 
 def _check_covariance(cov, what: str) -> np.ndarray:
     cov = np.asarray(cov, dtype=np.float64)
-    if cov.shape != (3, 3) or not np.all(np.isfinite(cov)):
-        raise ValueError(f"{what}: covariance must be a finite 3 x 3 matrix, got shape {cov.shape}")
+    if cov.shape != (3, 3):
+        raise ValueError(f"{what}: covariance must be a 3 x 3 matrix, got shape {cov.shape}")
+    if not np.all(np.isfinite(cov)):
+        raise ValueError(f"{what}: covariance has non-finite entries {cov.tolist()}")
     cov = 0.5 * (cov + cov.T)
     if np.linalg.eigvalsh(cov)[0] <= 0:
         raise ValueError(f"{what}: covariance is not positive definite (eigenvalues {np.linalg.eigvalsh(cov)})")

@@ -106,45 +106,73 @@ class OnlineBackend:
         self.icp_failures = 0
         self.wheel_fallbacks = 0   # keyframes re-added on the wheel factor after a failed update
         self.bridged = 0           # keyframes that entered only on the weak bridge factor
+        self.refused: Counter = Counter()   # keyframes whose factors were refused (bad input), by error type
+        self.refused_messages: list[str] = []   # their messages (the first MAX_ERRORS_KEPT)
 
     def add(self, item: KeyframeInput, search_loops: bool = True) -> np.ndarray:
-        """Add the keyframe's pose and factors, update iSAM2, search loops; returns its pose (map)."""
+        """Add the keyframe's pose and factors, update iSAM2, search loops; returns its pose (map).
+
+        A keyframe whose factors are refused (ValueError: bad covariance, no wheel increment) leaves
+        nothing queued and enters on the bridge factor (counted in :attr:`refused`), so the next
+        keyframe still has its predecessor in the graph."""
         kf, graph = item.keyframe, self.graph
         if kf.key == 0:
             graph.add_pose(0, kf.odom)
-        else:
-            if item.wheel_delta is None:
-                raise ValueError(f"keyframe {kf.key} has no wheel increment")
-            icp_ok = item.icp is not None and item.icp.ok
-            step = item.icp.fused if icp_ok else item.wheel_delta
-            graph.add_pose(kf.key, compose(graph.latest, step))
-            if not icp_ok or graph.config.wheels_with_icp:
-                graph.add_between(kf.key - 1, kf.key, item.wheel_delta, item.wheel_covariance, "wheel")
-            if icp_ok:
-                graph.add_between(kf.key - 1, kf.key, item.icp.delta, item.icp.covariance, "icp")
-            else:
-                self.icp_failures += int(item.icp is not None)
-        try:
             graph.update()
-        except GraphUpdateError:   # rolled back (counted in graph.update_failures): retry on the wheel factor alone
-            if kf.key == 0:
-                raise
-            graph.add_pose(kf.key, compose(graph.latest, item.wheel_delta))
-            graph.add_between(kf.key - 1, kf.key, item.wheel_delta, item.wheel_covariance, "wheel")
+        elif self._queued(item, self._queue):
             try:
                 graph.update()
-                self.wheel_fallbacks += 1
-            except GraphUpdateError:   # still rolled back: bridge the key so later keyframes connect
-                self._bridge(kf.key, item.wheel_delta)
+            except GraphUpdateError:   # rolled back (counted in graph.update_failures): retry on the wheel factor alone
+                if self._queued(item, self._queue_wheel):
+                    try:
+                        graph.update()
+                        self.wheel_fallbacks += 1
+                    except GraphUpdateError:   # still rolled back: bridge the key so later keyframes connect
+                        self._bridge(kf.key, item.wheel_delta)
         self.loops.add_keyframe(kf)
         if search_loops:
             self.loops.search(kf.key)
         return graph.latest
 
+    def _queued(self, item: KeyframeInput, queue: Callable[[KeyframeInput], None]) -> bool:
+        """Run ``queue(item)``; on ValueError discard what it queued, count it, bridge the key and
+        return False."""
+        try:
+            queue(item)
+            return True
+        except ValueError as exc:
+            self.graph.discard_pending()
+            self.refused[type(exc).__name__] += 1
+            if len(self.refused_messages) < MAX_ERRORS_KEPT:
+                self.refused_messages.append(f"keyframe {item.keyframe.key}: {exc}")
+            self._bridge(item.keyframe.key, np.zeros(3) if item.wheel_delta is None else item.wheel_delta)
+            return False
+
+    def _queue_wheel(self, item: KeyframeInput) -> None:
+        """Queue a keyframe's pose on its wheel factor alone (the retry after a failed update)."""
+        self.graph.add_pose(item.keyframe.key, compose(self.graph.latest, item.wheel_delta))
+        self.graph.add_between(item.keyframe.key - 1, item.keyframe.key, item.wheel_delta,
+                               item.wheel_covariance, "wheel")
+
+    def _queue(self, item: KeyframeInput) -> None:
+        """Queue a keyframe's pose and its wheel / ICP factors (ValueError on bad input)."""
+        kf, graph = item.keyframe, self.graph
+        if item.wheel_delta is None:
+            raise ValueError(f"keyframe {kf.key} has no wheel increment")
+        icp_ok = item.icp is not None and item.icp.ok
+        step = item.icp.fused if icp_ok else item.wheel_delta
+        graph.add_pose(kf.key, compose(graph.latest, step))
+        if not icp_ok or graph.config.wheels_with_icp:
+            graph.add_between(kf.key - 1, kf.key, item.wheel_delta, item.wheel_covariance, "wheel")
+        if icp_ok:
+            graph.add_between(kf.key - 1, kf.key, item.icp.delta, item.icp.covariance, "icp")
+        else:
+            self.icp_failures += int(item.icp is not None)
 
     def _bridge(self, key: int, wheel_delta: np.ndarray) -> None:
         """Add ``key`` on one weak, well-conditioned between factor (``graph.bridge_sigmas``; a
-        non-finite wheel increment counts as no motion) after both of its updates failed."""
+        non-finite wheel increment counts as no motion) after both of its updates failed or its
+        factors were refused."""
         graph = self.graph
         delta = np.nan_to_num(np.asarray(wheel_delta, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         graph.add_pose(key, compose(graph.latest, delta))

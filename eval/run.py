@@ -395,6 +395,8 @@ def _graph_failures(pipe: SlamPipeline, mismatch: dict) -> dict:
     return {"count": int(sum(graph.update_failures.values())), "reasons": dict(graph.update_failures),
             "messages": list(graph.failures), "wheel_fallbacks": getattr(pipe.backend.online, "wheel_fallbacks", 0),
             "bridged": getattr(pipe.backend.online, "bridged", 0),
+            "refused": dict(getattr(pipe.backend.online, "refused", {})),
+            "refused_messages": list(getattr(pipe.backend.online, "refused_messages", [])),
             "loops_dropped": int(loops.get("graph_update_failed", 0)),
             **{k: {"count": len(v), "keys": v[:20]} for k, v in mismatch.items()}}
 

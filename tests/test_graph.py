@@ -288,3 +288,31 @@ def test_keyframe_whose_updates_both_fail_is_bridged(square_case, monkeypatch):
     assert graph.keys == list(range(8)) and len(graph.factors("wheel")) == 7
     # the bridge is weak, but with nothing else pulling it the chain still follows the odometry
     assert np.allclose(graph.poses(), odom, atol=1e-3)
+
+
+def test_refused_keyframe_leaves_nothing_queued_and_the_chain_goes_on(square_case):
+    """A keyframe whose factor is refused (NaN covariance: ValueError) must not leave its pose queued
+    without a factor: before the fix that pose entered with the next keyframe, every later update was
+    indeterminate and the wheel-only retry raised 'pose k was never added' for each keyframe after."""
+    from mmwave_slam.backend.keyframes import Keyframe
+    from mmwave_slam.backend.pipeline import KeyframeInput, OnlineBackend
+
+    truth, meas = square_case
+    backend = OnlineBackend()
+    graph = backend.graph
+    odom = compose_increments(meas[:9])
+    cov = np.diag(SIGMAS ** 2)
+    for k in range(10):
+        kf = Keyframe(k, float(k), odom[k], None, 0.0)
+        bad = np.full((3, 3), np.nan) if k == 4 else cov
+        item = KeyframeInput(kf) if k == 0 else KeyframeInput(kf, meas[k - 1], bad)
+        backend.add(item, search_loops=False)
+        assert graph._new_factors == [] and graph._new_values.size() == 0   # nothing left queued
+    assert backend.refused == {"ValueError": 1} and "keyframe 4" in backend.refused_messages[0]
+    assert backend.bridged == 1 and sum(graph.update_failures.values()) == 0
+    assert graph.keys == list(range(10)) and len(graph.factors("wheel")) == 9
+    bridge = [r for r in graph.factors("wheel") if r.keys == (3, 4)]
+    assert len(bridge) == 1 and np.allclose(np.sqrt(np.diag(bridge[0].covariance)), graph.config.bridge_sigmas)
+    # the keyframes after the refused one keep their measured steps
+    steps = relative_pose(graph.poses()[4:-1], graph.poses()[5:])
+    np.testing.assert_allclose(steps, meas[4:9], atol=1e-3)
