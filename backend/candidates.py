@@ -32,6 +32,10 @@ class PoseOdometryConfig(Strict):
     translation_variance: float = Field(0.01, gt=0, description="m^2 per m travelled")
     rotation_variance: float = Field(0.01, gt=0, description="rad^2 per rad turned")
     rotation_per_metre: float = Field(0.001, ge=0, description="rad^2 of yaw per m travelled")
+    # 0 = the earlier model; a rotation in place then has only floor_variance of translation (1 mm),
+    # which made iSAM2's Cholesky indeterminate on Intel-as-radar (docs/backend.md "Graph update failures")
+    translation_per_radian: float = Field(0.0, ge=0, description="m^2 of translation per rad turned "
+                                          "(Thrun et al. 2005 sect. 5.4 alpha_2; gmapping's rotation-to-translation term)")
     floor_variance: float = Field(1e-6, gt=0, description="m^2 / rad^2 on every diagonal entry")
     max_hold: float = Field(0.5, ge=0, description="s a query may extrapolate past the last pose (held)")
 
@@ -99,7 +103,7 @@ class PoseOdometry:
         dist = float(np.hypot(*np.diff(path[:, :2], axis=0).T).sum())
         turn = float(np.abs(np.diff(path[:, 2])).sum())
         cfg = self.config
-        var_xy = cfg.translation_variance * dist + cfg.floor_variance
+        var_xy = cfg.translation_variance * dist + cfg.translation_per_radian * turn + cfg.floor_variance
         var_yaw = cfg.rotation_variance * turn + cfg.rotation_per_metre * dist + cfg.floor_variance
         return relative_pose(p0, p1), np.diag([var_xy, var_xy, var_yaw])
 

@@ -288,6 +288,9 @@ pipeline:
                                  # worse than the thesis robot's; as configs/slam_lidar.yaml
     rotation_variance: 0.05      # CARMEN: rad^2 per rad turned (as slam_lidar.yaml)
     rotation_per_metre: 0.01     # CARMEN: rad^2 of yaw per m travelled (as slam_lidar.yaml)
+    # CARMEN: m^2 of translation per rad turned (10 cm per rad; the 0.01 of the other terms). Without it a
+    # rotation in place got a 1.4 mm translation sigma and iSAM2's Cholesky failed 14x on Intel (docs/backend.md)
+    translation_per_radian: 0.01
     floor_variance: 1.0e-6       # m^2 / rad^2: keeps a standing robot's covariance invertible
     max_hold: 0.5                # s a query may extrapolate past the last pose (CARMEN ODOM ~ 10-40 Hz)
   redraw_every: 10               # keyframes between two map re-draws without a loop (engineering choice)

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mmwave_slam.backend.candidates import (Candidate, PoseOdometry, chain_steps, compose_with_covariance,
+from mmwave_slam.backend.candidates import (Candidate, PoseOdometry, PoseOdometryConfig, chain_steps, compose_with_covariance,
                                             laser_to_scan)
 from mmwave_slam.backend.kinematics import compose_increments
 from mmwave_slam.backend.pipeline import SlamPipeline
@@ -44,6 +44,18 @@ def test_pose_odometry_interpolates_and_counts_bad_poses():
     assert cov[0, 0] == pytest.approx(odo.config.translation_variance * 1.0 + odo.config.floor_variance)
     with pytest.raises(ValueError):
         odo.pose(5.0)
+
+
+def test_pose_odometry_rotation_in_place_has_translation_noise():
+    """A rotation in place gets translation_per_radian x |turn| of translation variance (the term whose
+    absence left a 1.4 mm sigma and an indeterminate iSAM2 system on Intel-as-radar)."""
+    cfg = PoseOdometryConfig(translation_per_radian=0.01)
+    odo = PoseOdometry(cfg)
+    assert odo.add(OdometryPose(0.0, 2.0, 1.0, 0.0)) and odo.add(OdometryPose(1.0, 2.0, 1.0, 0.5))
+    _, cov = odo.increment_with_covariance(0.0, 1.0)
+    assert cov[0, 0] == pytest.approx(0.01 * 0.5 + cfg.floor_variance, rel=1e-9)
+    assert cov[2, 2] == pytest.approx(cfg.rotation_variance * 0.5 + cfg.floor_variance, rel=1e-9)
+    assert PoseOdometryConfig().translation_per_radian == 0.0
 
 
 def _cand(i, wd, icp=None):
