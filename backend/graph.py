@@ -16,7 +16,10 @@ errors surface as RuntimeError / ValueError) everything queued for it is discard
 rebuilt from the committed factors at their linearization point (gtsam cannot undo a half-done
 update; the estimate is re-solved there, equal to the previous one when that had converged), the
 failure is counted in :attr:`PoseGraph.update_failures` and :class:`GraphUpdateError`
-is raised; the graph then equals the graph before the call and takes the next update.
+is raised; the graph then equals the graph before the call and takes the next update. Any other
+exception escaping the update (KeyboardInterrupt, an error in a patched hook) is rolled back the
+same way and re-raised unchanged: a half-done update must never stay behind, or iSAM2 keeps the
+new key while it is still queued and every later update fails with "key already exists".
 """
 
 from __future__ import annotations
@@ -189,6 +192,9 @@ class PoseGraph:
             latest = as_array(self.isam.calculateEstimatePose2(self._keys[-1])) if self._keys else None
         except (RuntimeError, ValueError) as exc:
             raise self._rollback(exc) from exc
+        except BaseException as exc:   # anything else (an interrupt, a bug in a caller's hook): undo, re-raise as is
+            self._rollback(exc)
+            raise
         self._latest = latest
         self.update_seconds.append(time.perf_counter() - start)
         for rec, slot in zip(self._new_factors, result.getNewFactorsIndices()):

@@ -316,3 +316,47 @@ def test_refused_keyframe_leaves_nothing_queued_and_the_chain_goes_on(square_cas
     # the keyframes after the refused one keep their measured steps
     steps = relative_pose(graph.poses()[4:-1], graph.poses()[5:])
     np.testing.assert_allclose(steps, meas[4:9], atol=1e-3)
+
+
+class _InterruptAfterUpdate:
+    """iSAM2 proxy whose next update runs (the new key enters iSAM2) and then raises
+    KeyboardInterrupt: an exception outside gtsam's errors, escaping a half-done update."""
+
+    def __init__(self, isam):
+        self.isam, self.armed = isam, True
+
+    def update(self, *args):
+        result = self.isam.update(*args)
+        if self.armed:
+            self.armed = False
+            raise KeyboardInterrupt
+        return result
+
+    def __getattr__(self, name):
+        return getattr(self.isam, name)
+
+
+def test_any_exception_in_update_is_rolled_back_and_the_retry_is_consistent(square_case):
+    """The reoptimize diagnostic's failure loop: an exception other than gtsam's escaped the update,
+    the new key stayed in iSAM2 *and* in the queue, and every later update failed with "key already
+    exists" (282 times on Intel). Now the update is undone, the exception re-raised unchanged, and the
+    same key goes in on the retry."""
+    truth, meas = square_case
+    n = 20
+    graph, _ = build(truth[:n], meas[: n - 1], loop=False)
+    before, keys = graph.poses(), graph.keys
+    graph.isam = _InterruptAfterUpdate(graph.isam)
+    graph.add_pose(n, truth[n])
+    graph.add_between(n - 1, n, meas[n - 1], np.diag(SIGMAS ** 2), "wheel")
+    with pytest.raises(KeyboardInterrupt):
+        graph.update()
+    assert graph.keys == keys and graph._new_values.size() == 0 and graph._new_factors == []
+    assert not graph.isam.getLinearizationPoint().exists(n)       # the rebuilt iSAM2 lacks the half-added key
+    assert np.allclose(graph.poses(), before, atol=1e-6)
+    assert sum(graph.update_failures.values()) == 1
+    for k in (n, n + 1):                                           # the retry and the next keyframe go in
+        graph.add_pose(k, compose_increments(meas[:k])[-1])
+        graph.add_between(k - 1, k, meas[k - 1], np.diag(SIGMAS ** 2), "wheel")
+        graph.update()
+    assert graph.keys == keys + [n, n + 1] and len(graph.poses()) == n + 2
+    np.testing.assert_allclose(relative_pose(graph.poses()[n - 1], graph.poses()[n]), meas[n - 1], atol=1e-3)
