@@ -301,6 +301,8 @@ pipeline:
     translation_variance: 0.01   # m^2 per m travelled
     rotation_variance: 0.01      # rad^2 per rad turned
     rotation_per_metre: 0.001    # rad^2 of yaw per m travelled
+    translation_per_radian: 0.0  # m^2 of translation per rad turned (Thrun et al. 2005 sect. 5.4 alpha_2); 0 = none
+                                 # (the earlier model; configs/slam_carmen_radar.yaml needs it, docs/backend.md)
     floor_variance: 1.0e-6       # m^2 / rad^2: keeps a standing robot's covariance invertible
     max_hold: 0.5                # s a query may extrapolate past the last pose (CARMEN ODOM ~ 10-40 Hz)
   redraw_every: 10               # keyframes between two map re-draws without a loop (engineering choice)

@@ -60,6 +60,7 @@ backend:
       min_speed: 0.1             # m/s
       min_yaw_rate: 0.2          # rad/s
       doppler_sigma_floor: [0.01, 0.02]        # m/s, rad/s
+      doppler_elevation_sigma: 0.05  # rad, as slam.yaml (docs/backend.md "Doppler elevation bias")
       gate_chi2_2dof: 9.21       # chi2(2) 99 %
       gate_chi2_1dof: 6.63       # chi2(1) 99 %
       # The stated ICP / Doppler covariances are conservative (measured variance factors ~0.1 / ~0.6);
@@ -159,6 +160,7 @@ backend:
     # refine_starts best others continue to max_iterations (all starts in one vectorized KD query).
     coarse_iterations: 4
     refine_starts: 2
+    convergence: 1.0e-4        # m/rad step that stops a start, as slam.yaml (docs/performance.md)
     # Corridor aliasing: the along-corridor information of a match is weak. Below degenerate_ratio
     # (weakest / strongest eigenvalue of the x, y information) the weak direction's variance is raised
     # to weak_variance m^2 (the loop then fixes only the cross-corridor offset and yaw); below
@@ -288,9 +290,9 @@ pipeline:
                                  # worse than the thesis robot's; as configs/slam_lidar.yaml
     rotation_variance: 0.05      # CARMEN: rad^2 per rad turned (as slam_lidar.yaml)
     rotation_per_metre: 0.01     # CARMEN: rad^2 of yaw per m travelled (as slam_lidar.yaml)
-    # CARMEN: m^2 of translation per rad turned (10 cm per rad; the 0.01 of the other terms). Without it a
-    # rotation in place got a 1.4 mm translation sigma and iSAM2's Cholesky failed 14x on Intel (docs/backend.md)
-    translation_per_radian: 0.01
+    translation_per_radian: 0.01 # CARMEN: m^2 per rad turned (10 cm/rad, as the other terms' 0.01): without it a
+                                 # rotation in place had a 1.4 mm translation sigma and iSAM2's Cholesky failed
+                                 # 14 times on full Intel (docs/backend.md "Graph update failures")
     floor_variance: 1.0e-6       # m^2 / rad^2: keeps a standing robot's covariance invertible
     max_hold: 0.5                # s a query may extrapolate past the last pose (CARMEN ODOM ~ 10-40 Hz)
   redraw_every: 10               # keyframes between two map re-draws without a loop (engineering choice)
