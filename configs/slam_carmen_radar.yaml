@@ -313,6 +313,9 @@ pipeline:
                                  # worse than the thesis robot's; as configs/slam_lidar.yaml
     rotation_variance: 0.05      # CARMEN: rad^2 per rad turned (as slam_lidar.yaml)
     rotation_per_metre: 0.01     # CARMEN: rad^2 of yaw per m travelled (as slam_lidar.yaml)
+    translation_per_radian: 0.01 # CARMEN: m^2 per rad turned (10 cm/rad, as the other terms' 0.01): without it a
+                                 # rotation in place had a 1.4 mm translation sigma and iSAM2's Cholesky failed
+                                 # 14 times on full Intel (docs/backend.md "Graph update failures")
     floor_variance: 1.0e-6       # m^2 / rad^2: keeps a standing robot's covariance invertible
     max_hold: 0.5                # s a query may extrapolate past the last pose (CARMEN ODOM ~ 10-40 Hz)
   redraw_every: 10               # keyframes between two map re-draws without a loop (engineering choice)
