@@ -32,7 +32,7 @@ from scipy.special import ndtr
 
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import DopplerConfig
-from mmwave_slam.frontend.doppler import DopplerFit, _gates, ego_design, robust_linear_fit, unit_directions
+from mmwave_slam.frontend.doppler import DopplerFit, doppler_gates, ego_design, robust_linear_fit, unit_directions
 from mmwave_slam.frontend.scan import MergedScan
 
 # Numerical resolution of the deconvolution (not tunables): the grid (10 mrad) and histogram (5 mrad)
@@ -155,7 +155,7 @@ def speed_given_yaw_rate(scan: MergedScan, levers: np.ndarray, resolutions: np.n
     dirs[scan.synthetic] = np.nan
     a = ego_design(dirs, np.asarray(levers, dtype=np.float64).reshape(-1, 3)[scan.radar], lateral=False)
     b = scan.doppler - a[:, 1] * yaw_rate
-    fit = robust_linear_fit(a[:, :1], b, *_gates(np.asarray(resolutions)[scan.radar], len(b), cfg), cfg, rng)
+    fit = robust_linear_fit(a[:, :1], b, *doppler_gates(np.asarray(resolutions)[scan.radar], len(b), cfg), cfg, rng)
     if not fit.ok:
         return fit
     a_in = a[fit.inliers]

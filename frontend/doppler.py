@@ -178,7 +178,9 @@ def unit_directions(xyz: np.ndarray) -> np.ndarray:
         return np.where(r > _MIN_RANGE, xyz / r, np.nan)
 
 
-def _gates(resolution: np.ndarray | float, n: int, cfg: DopplerConfig):
+def doppler_gates(resolution: np.ndarray | float, n: int, cfg: DopplerConfig):
+    """Per-point (inlier, moving, noise-floor) thresholds in m/s for ``n`` points from the velocity
+    resolution (m/s, scalar or per point) and the config's multiples of it; ValueError if not > 0."""
     res = np.broadcast_to(np.asarray(resolution, dtype=np.float64), (n,))
     if not np.all(res > 0):
         raise ValueError(f"velocity resolution must be positive m/s, got {np.unique(res)}")
@@ -197,7 +199,7 @@ def sensor_velocity(points: np.ndarray, resolution: float, cfg: DopplerConfig,
         raise ValueError(f"points must be N x 5 (x, y, z, doppler, snr), got {pts.shape}")
     d = unit_directions(pts[:, :3])
     a = -(d if cfg.single_radar_model == "3d" else d[:, :2])
-    return robust_linear_fit(a, pts[:, DOPPLER], *_gates(resolution, len(pts), cfg), cfg, rng)
+    return robust_linear_fit(a, pts[:, DOPPLER], *doppler_gates(resolution, len(pts), cfg), cfg, rng)
 
 
 def ego_design(directions: np.ndarray, levers: np.ndarray, lateral: bool) -> np.ndarray:
@@ -220,7 +222,7 @@ def ego_motion(directions: np.ndarray, levers: np.ndarray, doppler: np.ndarray,
     """
     a = ego_design(np.asarray(directions, float), np.asarray(levers, float), cfg.estimate_lateral)
     doppler = np.asarray(doppler, dtype=np.float64)
-    return robust_linear_fit(a, doppler, *_gates(resolution, len(doppler), cfg), cfg, rng)
+    return robust_linear_fit(a, doppler, *doppler_gates(resolution, len(doppler), cfg), cfg, rng)
 
 
 def radar_resolutions(robot: Robot, cfg: DopplerConfig) -> np.ndarray:
