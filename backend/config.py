@@ -35,6 +35,8 @@ class WheelCalibrationConfig(Strict):
     icp_yaw: bool = Field(True, description="ICP steps measure the yaw scale")
     doppler_translation: bool = Field(True, description="Doppler forward speeds measure the translation scale")
     doppler_yaw: bool = Field(False, description="Doppler yaw rates measure the yaw scale")
+    doppler_speed_only: bool = Field(True, description="when the joint (v, w) Doppler solve is refused, solve v alone "
+                                     "with w held at the wheel yaw rate (one radar, short lever arm)")
     min_variance_factor: float = Field(0.01, gt=0, description="floor of the a posteriori variance factor")
     min_translation: float = Field(0.02, ge=0, description="m of wheel travel an ICP step needs to be used")
     min_rotation: float = Field(0.02, ge=0, description="rad of wheel yaw an ICP step needs for the yaw scale")
@@ -43,6 +45,8 @@ class WheelCalibrationConfig(Strict):
     icp_sigma_floor: tuple[float, float, float] = Field((0.005, 0.005, 0.002), description="m, m, rad added to the ICP covariance")
     min_speed: float = Field(0.1, ge=0, description="m/s of wheel speed a Doppler sample needs")
     min_yaw_rate: float = Field(0.2, ge=0, description="rad/s of wheel yaw rate a Doppler yaw sample needs")
+    doppler_elevation_sigma: float = Field(0.05, ge=0, description="rad; elevation noise of the radars, "
+                                           "for the elevation-window bias of the Doppler speed (0: not modelled)")
     doppler_sigma_floor: tuple[float, float] = Field((0.01, 0.02), description="m/s, rad/s added to the Doppler covariance")
     gate_chi2_2dof: float = Field(9.21, gt=0, description="Mahalanobis^2 gate of an ICP translation residual (2 dof)")
     gate_chi2_1dof: float = Field(6.63, gt=0, description="Mahalanobis^2 gate of a yaw or Doppler speed residual (1 dof)")
@@ -154,6 +158,8 @@ class LoopClosureConfig(Strict):
     target_cache: int = Field(128, ge=1, description="candidate submaps kept prepared for registration")
     coarse_iterations: int = Field(4, ge=1, description="ICP steps from every start before refining the best")
     refine_starts: int = Field(2, ge=0, description="starts besides the first refined to max_iterations")
+    convergence: float = Field(1e-4, gt=0, description="a start stops when its step (norm of dx m, dy m, "
+                               "dyaw rad) is below this, as frontend.icp.convergence")
     degenerate_ratio: float = Field(0.0, ge=0, le=1, description="position information ratio below which the weak direction is inflated")
     weak_variance: float = Field(1.0, gt=0, description="m^2 along the weak direction of a degenerate match")
     min_degeneracy_ratio: float = Field(0.0, ge=0, le=1, description="position information ratio below which a match is refused")

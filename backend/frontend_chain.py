@@ -20,8 +20,9 @@ from collections import Counter
 import numpy as np
 
 from mmwave_slam.backend.calibration import WheelCalibration
-from mmwave_slam.backend.candidates import Candidate, FrameRecord, PoseOdometry, PoseOdometryConfig, laser_to_scan
+from mmwave_slam.backend.candidates import Candidate, FrameRecord, FrameTable, PoseOdometry, PoseOdometryConfig, laser_to_scan
 from mmwave_slam.backend.config import KinematicsConfig
+from mmwave_slam.backend.doppler_scale import DopplerSpeed, speed_given_yaw_rate
 from mmwave_slam.backend.kinematics import WheelOdometry
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import FrontendConfig
@@ -55,8 +56,11 @@ class FrontendChain:
         self.calibration = WheelCalibration(kinematics.calibration)
         self.lasers = {s.name: (s.mount.matrix(), s.range_window) for s in robot.lasers}
         self.resolutions = radar_resolutions(robot, config.doppler) if robot.radars else np.zeros(0)
+        self.levers = np.array([robot.extrinsic(r.name)[:3, 3] for r in robot.radars]).reshape(-1, 3)
+        sigma = kinematics.calibration.doppler_elevation_sigma
+        self.doppler_speed = DopplerSpeed(robot, sigma) if robot.radars and sigma > 0 else None
         self.candidates: list[Candidate] = []
-        self.frames: list[FrameRecord] = []
+        self.frames = FrameTable(FRONTEND_STAGES)
         self.counts: Counter = Counter()      # events used, Doppler outcomes, upsampler totals
         self.drops: Counter = Counter()       # events / frames / candidates not used, by reason
         self._merge_ms = 0.0
@@ -99,7 +103,7 @@ class FrontendChain:
         out = self._frames(self.merger.flush() if self.merger is not None else [])
         last = self.accumulator.flush()
         if last is not None:
-            out += self._candidate(last, self.frames[-1] if self.frames else None)
+            out += self._candidate(last, len(self.frames) - 1 if len(self.frames) else None)
         return out
 
     def dropped(self) -> dict[str, int]:
@@ -134,11 +138,10 @@ class FrontendChain:
                 odom = self.odometry.pose(scan.t)
             except ValueError:
                 odom = None
-            rec = FrameRecord(scan.t, odom, len(self.candidates), lat)
-            self.frames.append(rec)
+            row = self.frames.append(FrameRecord(scan.t, odom, len(self.candidates), lat))
             closed = self.accumulator.add(scan)
             if closed is not None:
-                out += self._candidate(closed, rec)
+                out += self._candidate(closed, row)
         return out
 
     def _doppler(self, scan: MergedScan) -> MergedScan:
@@ -146,25 +149,46 @@ class FrontendChain:
             return scan
         fit = ego_motion_from_scan(scan, self.robot, self.config.doppler, self.rng, self.resolutions)
         self.counts["doppler_ok" if fit.ok else "doppler_refused"] += 1
+        self._calibrate_with_doppler(scan, fit)
         if not fit.ok:
             return scan
         self.counts["doppler_moving_points"] += int(fit.moving.sum())
-        self._calibrate_with_doppler(scan.t, fit.params, fit.covariance)
         return flag_moving(scan, fit)
 
-    def _calibrate_with_doppler(self, t: float, params: np.ndarray, cov: np.ndarray) -> None:
-        """Feed the Doppler (v, w) of the merge period ending at ``t`` and the raw wheel (v, w) over
-        the same period to the wheel calibration."""
-        period = self.config.merge.period
+    def _calibrate_with_doppler(self, scan: MergedScan, fit) -> None:
+        """Feed the Doppler (v, w) of the merge period ending at ``scan.t`` and the raw wheel (v, w) over
+        the same period to the wheel calibration; the Doppler speed is the elevation-corrected one
+        (backend/doppler_scale.py) when the calibration will use it as a forward-speed sample. A refused
+        joint solve (one radar: yaw rate unobservable) gives a speed-only sample with w = the wheels'."""
+        period, cal = self.config.merge.period, self.calibration.config
+        wants_speed = cal.enabled and cal.doppler_translation
+        if not fit.ok and not (wants_speed and cal.doppler_speed_only):
+            return
         try:
-            inc, inc_cov = self.odometry.increment_with_covariance(t - period, t)
+            inc, inc_cov = self.odometry.increment_with_covariance(scan.t - period, scan.t)
         except ValueError:
             return
         wheel = np.array([np.hypot(inc[0], inc[1]) * np.sign(inc[0]), inc[2]]) / period
         wheel_cov = inc_cov[np.ix_([0, 2], [0, 2])] / period ** 2
-        self.calibration.update_velocity(wheel, wheel_cov, params[:2], cov[:2, :2], t)
+        moving = wants_speed and abs(wheel[0]) >= cal.min_speed
+        yaw_rate = None
+        if not fit.ok:
+            if not moving:
+                return
+            yaw_rate = float(wheel[1])
+            fit = speed_given_yaw_rate(scan, self.levers, self.resolutions, yaw_rate, float(wheel_cov[1, 1]),
+                                       self.config.doppler, self.rng)
+            self.counts["doppler_speed_only_ok" if fit.ok else "doppler_speed_only_refused"] += 1
+            if not fit.ok:
+                return
+        params = fit.params if yaw_rate is None else np.array([fit.params[0], yaw_rate])
+        cov = fit.covariance[:2, :2] if yaw_rate is None else np.diag([fit.covariance[0, 0], wheel_cov[1, 1]])
+        if self.doppler_speed is not None and moving:
+            speed = self.doppler_speed.speed(scan, fit, yaw_rate)
+            params = params if speed is None else speed
+        self.calibration.update_velocity(wheel, wheel_cov, params[:2], cov, scan.t, yaw=yaw_rate is None)
 
-    def _candidate(self, scan: MergedScan, frame: FrameRecord | None) -> list[Candidate]:
+    def _candidate(self, scan: MergedScan, frame: int | None) -> list[Candidate]:
         try:
             odom = self.odometry.pose(scan.t)
             prev = self.candidates[-1] if self.candidates else None
@@ -178,7 +202,7 @@ class FrontendChain:
         step = self.icp.register(scan, delta, cov)
         self.calibration.update(raw, raw_cov, step, scan.t)
         if frame is not None:
-            frame.latency["icp"] += (time.perf_counter() - start) * 1e3
+            self.frames.add_ms(frame, "icp", (time.perf_counter() - start) * 1e3)
         if step is not None:
             self.counts[f"icp_{'accepted' if step.ok else step.reason}"] += 1
         cand = Candidate(len(self.candidates), scan.t, odom, scan,

@@ -35,7 +35,6 @@ from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.loop_verify import _Target, downsample, verify
 from mmwave_slam.backend.place_recognition import PlaceDatabase
 from mmwave_slam.backend.scan_view import ScanFans
-from mmwave_slam.frontend.geometry import se2, transform_xy
 from mmwave_slam.frontend.icp import compose
 
 #: Outcomes of a candidate.
@@ -85,6 +84,9 @@ class LoopCloser:
         self.target_builds = 0
         self._travelled: list[float] = []
         self._targets: OrderedDict[int, _Target] = OrderedDict()
+        # planar points of the newest keyframes read through ``stored_xy`` (the windows of
+        # add_keyframe / search: 2 x submap_keyframes + 1 of them, LRU)
+        self._xy_cache: OrderedDict[int, np.ndarray] = OrderedDict()
         self._next_search = 0
         #: planar points (N, 2) of a keyframe whose ``xy`` was released (set by the pipeline's store)
         self.stored_xy: Callable[[int], np.ndarray] | None = None
@@ -92,10 +94,16 @@ class LoopCloser:
     def keyframe_xy(self, key: int) -> np.ndarray:
         """Planar points (N, 2) of keyframe ``key`` in its frame: its ``xy``, else from ``stored_xy``."""
         xy = self.keyframes[key].xy
-        if xy is None:
-            if self.stored_xy is None:
-                raise KeyError(f"keyframe {key} has no points in memory and the loop closer no store")
-            xy = self.stored_xy(key)
+        if xy is not None:
+            return xy
+        if key in self._xy_cache:
+            self._xy_cache.move_to_end(key)
+            return self._xy_cache[key]
+        if self.stored_xy is None:
+            raise KeyError(f"keyframe {key} has no points in memory and the loop closer no store")
+        xy = self._xy_cache[key] = self.stored_xy(key)
+        if len(self._xy_cache) > 2 * self.config.submap_keyframes + 1:
+            self._xy_cache.popitem(last=False)
         return xy
 
     def add_keyframe(self, kf: Keyframe) -> None:
@@ -199,9 +207,13 @@ class LoopCloser:
             poses = np.array([self.keyframes[k].odom for k in keys])
         else:
             poses = self.graph.poses()[keys]
-        ref = poses[keys.index(frame)]
-        parts = [transform_xy(se2(relative_pose(ref, p)), self.keyframe_xy(k)) for k, p in zip(keys, poses)]
-        return downsample(np.concatenate(parts), self.config.voxel_size) if parts else np.zeros((0, 2))
+        if not keys:
+            return np.zeros((0, 2))
+        rel = relative_pose(poses[keys.index(frame)], poses)      # (K, 3), all in one call
+        c, s = np.cos(rel[:, 2]), np.sin(rel[:, 2])
+        rot = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=1)   # (K, 2, 2)
+        parts = [self.keyframe_xy(k) @ r.T + t for k, r, t in zip(keys, rot, rel[:, :2])]
+        return downsample(np.concatenate(parts), self.config.voxel_size)
 
     def _target(self, key: int, eligible: np.ndarray | None = None) -> _Target | None:
         """The cached registration target of keyframe ``key``'s submap (None: too few points); a spatial

@@ -49,22 +49,23 @@ def _transform(source_xy: np.ndarray, poses: np.ndarray) -> np.ndarray:
 def _residuals(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float):
     """For each pose (S, 3): scan points in the target frame (S, N, 2), partner index, on-line mask,
     point-to-line residual (0 off lines), per-point error (line residual, else point distance,
-    capped at the gate), found mask; one KD-tree query for all poses."""
+    capped at the gate), found mask, partner normals (S, N, 2); one KD-tree query for all poses."""
     world = _transform(source_xy, poses)
     dist, idx = target.tree.query(world.reshape(-1, 2), distance_upper_bound=gate)
     dist, idx = dist.reshape(world.shape[:2]), idx.reshape(world.shape[:2])
     found = np.isfinite(dist)
     safe = np.minimum(idx, len(target.xy) - 1)
     line = found & target.on_line[safe]
-    resid = np.where(line, np.einsum("snd,snd->sn", target.normals[safe], world - target.xy[safe]), 0.0)
+    normals = target.normals[safe]
+    resid = np.where(line, np.einsum("snd,snd->sn", normals, world - target.xy[safe]), 0.0)
     err = np.where(line, np.abs(resid), np.where(found, dist, gate))
-    return world, safe, line, resid, np.minimum(err, gate), found
+    return world, safe, line, resid, np.minimum(err, gate), found, normals
 
 
 def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, iterations: int,
                   cfg: LoopClosureConfig) -> np.ndarray:
     """``iterations`` damped, Geman-McClure weighted point-to-line Gauss-Newton steps from every
-    pose (S, 3) at once; a pose stops when its step is below 1e-5 or it has < 3 line partners."""
+    pose (S, 3) at once; a pose stops when its step is below ``cfg.convergence`` or it has < 3 line partners."""
     poses = np.array(poses, dtype=np.float64).reshape(-1, 3)
     damping = np.diag(cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64))
     s2 = cfg.point_sigma ** 2
@@ -72,8 +73,7 @@ def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, ite
     for _ in range(iterations):
         if not active.any():
             break
-        world, idx, line, resid, _, _ = _residuals(source_xy, target, poses[active], cfg.max_correspondence)
-        n = target.normals[idx]
+        world, _, line, resid, _, _, n = _residuals(source_xy, target, poses[active], cfg.max_correspondence)
         lever = world - poses[active, None, :2]
         jac = np.stack([n[..., 0], n[..., 1], -n[..., 0] * lever[..., 1] + n[..., 1] * lever[..., 0]], axis=-1)
         w = np.where(line, (s2 / (s2 + resid ** 2)) ** 2, 0.0)
@@ -85,7 +85,7 @@ def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, ite
         moved = poses[active] + step
         moved[:, 2] = wrap_angle(moved[:, 2])
         poses[active] = moved
-        still = ok & (np.linalg.norm(step, axis=1) >= 1e-5)
+        still = ok & (np.linalg.norm(step, axis=1) >= cfg.convergence)
         active[np.flatnonzero(active)[~still]] = False
     return poses
 
@@ -94,7 +94,7 @@ def _scores(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: flo
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per pose (S, 3): fitness (share of points with a partner within ``gate``), RMSE (m) of their
     errors, score (truncated mean squared error, m^2)."""
-    _, _, _, _, err, found = _residuals(source_xy, target, poses, gate)
+    _, _, _, _, err, found, _ = _residuals(source_xy, target, poses, gate)
     if err.shape[1] == 0:
         return np.zeros(len(poses)), np.full(len(poses), np.nan), np.full(len(poses), gate ** 2)
     n = found.sum(axis=1)
@@ -139,7 +139,7 @@ def covariance(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cfg: Lo
                ) -> np.ndarray:
     """Covariance (target frame, m^2 / rad^2) of the registered pose from the point-to-line Hessian
     of its correspondences (:func:`~mmwave_slam.frontend.icp.point_to_line_covariance`) + ``sigma_floor``."""
-    world, idx, line, _, _, _ = _residuals(source_xy, target, np.asarray(pose)[None], cfg.max_correspondence)
+    world, idx, line, _, _, _, _ = _residuals(source_xy, target, np.asarray(pose)[None], cfg.max_correspondence)
     world, idx, line = world[0], idx[0], line[0]
     floor = np.diag(np.square(cfg.sigma_floor))
     if line.sum() < 3:

@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 from pydantic import Field
 
-from mmwave_slam.backend.candidates import Candidate, PoseOdometryConfig, chain_steps
+from mmwave_slam.backend.candidates import Candidate, FrameTable, PoseOdometryConfig, chain_steps
 from mmwave_slam.backend.config import BackendConfig
 from mmwave_slam.backend.frontend_chain import FRONTEND_STAGES, FrontendChain
 from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph, as_array
@@ -50,7 +50,7 @@ class PipelineConfig(Strict):
     redraw_every: int = Field(10, ge=1, description="keyframes between two on_poses_changed without a loop")
     batch_at_end: bool = Field(True, description="batch LM over the final graph when the data ends")
     seed: int = Field(0, description="seed of the run's numpy Generator (Doppler RANSAC, upsampler noise)")
-    keyframe_lag: int = Field(1, ge=0, description="keyframes whose graph update + loop search may still "
+    keyframe_lag: int = Field(3, ge=0, description="keyframes whose graph update + loop search may still "
                               "run on the worker thread when a new one is added (0: on the frame path)")
     # 64 decoded scans: a loop submap needs 2 x submap_keyframes + 1 = 13; measured: no CPU change (docs/performance.md)
     scan_cache: int = Field(64, ge=1, description="candidate scans kept decoded in RAM; the others are on disk")
@@ -69,7 +69,9 @@ class PipelineSettings:
 class KeyframeUpdate:
     """One keyframe entering the graph: key, the candidate it came from, time (s), its pose in
     ``map`` right after the update, the composed ICP step (None for the first), the loop
-    candidates of its search and the wall time (ms) of the graph update and the loop search."""
+    candidates of its search, the wall time (ms) of the graph update and the loop search, and the
+    number of iSAM2 updates the graph had made when this keyframe's work ended (``graph_updates``:
+    exact at any lag, unlike reading ``graph.update_seconds`` from a listener)."""
 
     key: int
     candidate: int
@@ -80,6 +82,7 @@ class KeyframeUpdate:
     loops: list[LoopRecord]
     graph_ms: float
     loop_ms: float
+    graph_updates: int = 0
 
 
 @dataclass(eq=False)
@@ -103,45 +106,73 @@ class OnlineBackend:
         self.icp_failures = 0
         self.wheel_fallbacks = 0   # keyframes re-added on the wheel factor after a failed update
         self.bridged = 0           # keyframes that entered only on the weak bridge factor
+        self.refused: Counter = Counter()   # keyframes whose factors were refused (bad input), by error type
+        self.refused_messages: list[str] = []   # their messages (the first MAX_ERRORS_KEPT)
 
     def add(self, item: KeyframeInput, search_loops: bool = True) -> np.ndarray:
-        """Add the keyframe's pose and factors, update iSAM2, search loops; returns its pose (map)."""
+        """Add the keyframe's pose and factors, update iSAM2, search loops; returns its pose (map).
+
+        A keyframe whose factors are refused (ValueError: bad covariance, no wheel increment) leaves
+        nothing queued and enters on the bridge factor (counted in :attr:`refused`), so the next
+        keyframe still has its predecessor in the graph."""
         kf, graph = item.keyframe, self.graph
         if kf.key == 0:
             graph.add_pose(0, kf.odom)
-        else:
-            if item.wheel_delta is None:
-                raise ValueError(f"keyframe {kf.key} has no wheel increment")
-            icp_ok = item.icp is not None and item.icp.ok
-            step = item.icp.fused if icp_ok else item.wheel_delta
-            graph.add_pose(kf.key, compose(graph.latest, step))
-            if not icp_ok or graph.config.wheels_with_icp:
-                graph.add_between(kf.key - 1, kf.key, item.wheel_delta, item.wheel_covariance, "wheel")
-            if icp_ok:
-                graph.add_between(kf.key - 1, kf.key, item.icp.delta, item.icp.covariance, "icp")
-            else:
-                self.icp_failures += int(item.icp is not None)
-        try:
             graph.update()
-        except GraphUpdateError:   # rolled back (counted in graph.update_failures): retry on the wheel factor alone
-            if kf.key == 0:
-                raise
-            graph.add_pose(kf.key, compose(graph.latest, item.wheel_delta))
-            graph.add_between(kf.key - 1, kf.key, item.wheel_delta, item.wheel_covariance, "wheel")
+        elif self._queued(item, self._queue):
             try:
                 graph.update()
-                self.wheel_fallbacks += 1
-            except GraphUpdateError:   # still rolled back: bridge the key so later keyframes connect
-                self._bridge(kf.key, item.wheel_delta)
+            except GraphUpdateError:   # rolled back (counted in graph.update_failures): retry on the wheel factor alone
+                if self._queued(item, self._queue_wheel):
+                    try:
+                        graph.update()
+                        self.wheel_fallbacks += 1
+                    except GraphUpdateError:   # still rolled back: bridge the key so later keyframes connect
+                        self._bridge(kf.key, item.wheel_delta)
         self.loops.add_keyframe(kf)
         if search_loops:
             self.loops.search(kf.key)
         return graph.latest
 
+    def _queued(self, item: KeyframeInput, queue: Callable[[KeyframeInput], None]) -> bool:
+        """Run ``queue(item)``; on ValueError discard what it queued, count it, bridge the key and
+        return False."""
+        try:
+            queue(item)
+            return True
+        except ValueError as exc:
+            self.graph.discard_pending()
+            self.refused[type(exc).__name__] += 1
+            if len(self.refused_messages) < MAX_ERRORS_KEPT:
+                self.refused_messages.append(f"keyframe {item.keyframe.key}: {exc}")
+            self._bridge(item.keyframe.key, np.zeros(3) if item.wheel_delta is None else item.wheel_delta)
+            return False
+
+    def _queue_wheel(self, item: KeyframeInput) -> None:
+        """Queue a keyframe's pose on its wheel factor alone (the retry after a failed update)."""
+        self.graph.add_pose(item.keyframe.key, compose(self.graph.latest, item.wheel_delta))
+        self.graph.add_between(item.keyframe.key - 1, item.keyframe.key, item.wheel_delta,
+                               item.wheel_covariance, "wheel")
+
+    def _queue(self, item: KeyframeInput) -> None:
+        """Queue a keyframe's pose and its wheel / ICP factors (ValueError on bad input)."""
+        kf, graph = item.keyframe, self.graph
+        if item.wheel_delta is None:
+            raise ValueError(f"keyframe {kf.key} has no wheel increment")
+        icp_ok = item.icp is not None and item.icp.ok
+        step = item.icp.fused if icp_ok else item.wheel_delta
+        graph.add_pose(kf.key, compose(graph.latest, step))
+        if not icp_ok or graph.config.wheels_with_icp:
+            graph.add_between(kf.key - 1, kf.key, item.wheel_delta, item.wheel_covariance, "wheel")
+        if icp_ok:
+            graph.add_between(kf.key - 1, kf.key, item.icp.delta, item.icp.covariance, "icp")
+        else:
+            self.icp_failures += int(item.icp is not None)
 
     def _bridge(self, key: int, wheel_delta: np.ndarray) -> None:
         """Add ``key`` on one weak, well-conditioned between factor (``graph.bridge_sigmas``; a
-        non-finite wheel increment counts as no motion) after both of its updates failed."""
+        non-finite wheel increment counts as no motion) after both of its updates failed or its
+        factors were refused."""
         graph = self.graph
         delta = np.nan_to_num(np.asarray(wheel_delta, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         graph.add_pose(key, compose(graph.latest, delta))
@@ -196,7 +227,7 @@ class GraphBackend:
         end = time.perf_counter()
         self.keyframe_candidates.append(cand.index)
         return KeyframeUpdate(kf.key, cand.index, cand.t, self.graph.latest, kf, icp, loops,
-                              (mid - start) * 1e3, (end - mid) * 1e3)
+                              (mid - start) * 1e3, (end - mid) * 1e3, len(self.graph.update_seconds))
 
     def poses(self) -> dict[int, np.ndarray]:
         """Current iSAM2 estimate of every keyframe (key -> (x, y, yaw))."""
@@ -229,6 +260,7 @@ class SlamPipeline:
         self.final_poses: dict[int, np.ndarray] | None = None
         self._worker: ThreadPoolExecutor | None = None
         self._pending: deque[tuple[Future, Candidate]] = deque()   # on the worker, oldest first
+        self._worker_since_redraw = 0   # the worker's copy of _since_redraw (it alone touches it)
         self.store = ScanStore(cache=config.pipeline.scan_cache)
         self._keyframe_candidate: dict[int, int] = {}               # keyframe key -> candidate index
         self.backend.loops.stored_xy = lambda key: planar_xy(self.keyframe_scan(key))
@@ -294,7 +326,7 @@ class SlamPipeline:
     def replay(self, candidates: list[Candidate], frames: list) -> list[KeyframeUpdate]:
         """Feed candidates computed by an earlier run (``reoptimize``) instead of events; ``frames``
         (FrameRecord list) replace the frame records (frontend latencies kept, graph/loop re-measured)."""
-        self.frontend.frames = list(frames)
+        self.frontend.frames = FrameTable.of(frames, FRONTEND_STAGES)
         self.frontend.candidates = list(candidates)
         return self._candidates(list(candidates)) + self._join()
 
@@ -326,7 +358,7 @@ class SlamPipeline:
 
     def latency(self) -> dict[str, dict[str, float]]:
         """Per-stage wall time per merged frame (ms): p50, p95, p99, max, mean; plus "total"."""
-        rows = {s: np.array([f.latency.get(s, 0.0) for f in self.frontend.frames]) for s in STAGES}
+        rows = {s: self.frontend.frames.latency_ms(s) for s in STAGES}
         if rows[STAGES[0]].size:
             rows["total"] = sum(rows[s] for s in STAGES)
         out = {}
@@ -395,19 +427,28 @@ class SlamPipeline:
 
     def _work(self, item: KeyframeInput, cand: Candidate, snapshot: bool):
         """Worker thread: the keyframe's update and, when later keyframes may already be running at
-        its join (lag > 1), the poses right after it (what the synchronous run would notify)."""
+        its join (lag > 1) and its delivery will notify ``on_poses_changed`` (:meth:`_redraw_due`,
+        counted here in the same keyframe order as on delivery), the poses right after it (what the
+        synchronous run would notify). None otherwise: a snapshot costs a full iSAM2 estimate."""
         upd = self.backend.update(item, cand)
-        return upd, (self.backend.poses() if snapshot else None)
+        due = self._redraw_due(upd, self._worker_since_redraw + 1)
+        self._worker_since_redraw = 0 if due else self._worker_since_redraw + 1
+        return upd, (self.backend.poses() if snapshot and due else None)
 
-    def _frame_of(self, cand: Candidate):
-        return next((f for f in reversed(self.frontend.frames) if f.candidate == cand.index), None)
+    def _redraw_due(self, upd: KeyframeUpdate, since: int) -> bool:
+        """Whether delivering ``upd`` notifies the pose listeners (a loop accepted, or ``since``
+        keyframes delivered since the last notification reached ``redraw_every``)."""
+        return any(r.accepted for r in upd.loops) or since >= self.config.pipeline.redraw_every
 
-    @staticmethod
-    def _book(frame, ms: dict[str, float]) -> None:
-        """Add wall time (ms) spent on the frame path to the frame's per-stage latency."""
+    def _frame_of(self, cand: Candidate) -> int | None:
+        """Row (in ``frontend.frames``) of the last frame of ``cand``, or None."""
+        return self.frontend.frames.last_of(cand.index)
+
+    def _book(self, frame: int | None, ms: dict[str, float]) -> None:
+        """Add wall time (ms) spent on the frame path to the per-stage latency of frame row ``frame``."""
         if frame is not None:
             for stage, v in ms.items():
-                frame.latency[stage] = frame.latency.get(stage, 0.0) + v
+                self.frontend.frames.add_ms(frame, stage, v)
 
     def _apply(self, upd: KeyframeUpdate, poses: dict[int, np.ndarray] | None = None) -> list[KeyframeUpdate]:
         """Record a finished keyframe update and notify the listeners (``poses``: the graph's poses
@@ -421,7 +462,7 @@ class SlamPipeline:
                 self._error("listener", f"keyframe {upd.key}", exc)
         self._release(upd.key, upd.keyframe)
         self._since_redraw += 1
-        if any(r.accepted for r in upd.loops) or self._since_redraw >= self.config.pipeline.redraw_every:
+        if self._redraw_due(upd, self._since_redraw):
             self._notify_poses(self.backend.poses() if poses is None else poses)
         return [upd]
 

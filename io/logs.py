@@ -17,7 +17,6 @@ is zero (the ti_mmwave_rospkg driver leaves it zero), so all events share one cl
 from __future__ import annotations
 
 import json
-from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping
@@ -28,10 +27,8 @@ import yaml
 from mmwave_slam.configs import ConfigError, validate
 from mmwave_slam.configs.robot import Robot, load_robot
 from mmwave_slam.io import ros_messages as rm
-from mmwave_slam.io.bag_stream import MCAP_MAGIC, ROS1_MAGIC, RawMessage, StreamDamage, StreamEnd, stream_mcap, stream_rosbag1
-from mmwave_slam.io.bags import META_TOPIC, SCAN_TOPIC, TF_STATIC_TOPIC, TYPESTORE, radar_topic
-from mmwave_slam.io.events import Event, GroundTruthPose, LaserScan, OdometryPose, RadarFrame
-from mmwave_slam.io.pointcloud2 import PointCloudError, decode_pointcloud2
+from mmwave_slam.io.bags import META_TOPIC, TF_STATIC_TOPIC, radar_topic
+from mmwave_slam.io.events import Event
 
 WHEEL, GROUND_TRUTH, ODOMETRY = "wheel_speeds", "ground_truth", "odometry"
 DECODED_TYPES = {rm.POINTCLOUD2, rm.JOINT_STATE, rm.ODOMETRY, rm.LASER_SCAN, rm.TF_MESSAGE, rm.STRING}
@@ -52,13 +49,21 @@ class LogTruncated(LogError):
 
 @dataclass
 class Log:
-    """A recording read into memory. ``events()`` yields its events sorted by time (s).
+    """An opened recording. ``events()`` yields its events sorted by time (s).
 
-    ``counts``: messages read per topic; ``skipped``: of those, messages per topic not turned into
-    events (unmapped topic or unsupported type); ``dropped``: points and messages removed, by
-    reason; ``extrinsics``: tf_static transforms, child frame -> 4 x 4 (parent ``tf_parent[child]``
-    <- child); ``damage``: the :class:`LogTruncated` found, raised by ``events()`` after the last
-    good event unless the log was opened with ``recover=True``.
+    Bags are streamed: every ``events()`` call reads the file again and decodes message by message
+    (through a reorder buffer of ``reorder_s``), so a run holds only the events in flight. CARMEN
+    logs (small, and not time-ordered in file order) are read into ``in_memory`` at open.
+    ``event_list`` reads the whole log into ``in_memory`` on first use (for small logs and tests).
+
+    ``counts``: messages per topic (from the bag's index, else from a scan at open); ``skipped``:
+    of those, messages per topic not turned into events (unmapped topic or unsupported type);
+    ``dropped``: points and messages removed, by reason (of the last full pass); ``extrinsics``:
+    tf_static transforms, child frame -> 4 x 4 (parent ``tf_parent[child]`` <- child);
+    ``total``: messages that decode to events, from the header (a progress total), None unknown;
+    ``span_s``: (first, last) message time of the header, s; ``damage``: the :class:`LogTruncated`
+    found (at open for a scanned file, else while streaming), raised by ``events()`` after the
+    last good event unless the log was opened with ``recover=True``.
     """
 
     path: Path
@@ -73,7 +78,10 @@ class Log:
     warnings: list[str] = field(default_factory=list)
     damage: LogTruncated | None = None
     recover: bool = False
-    event_list: list[Event] = field(default_factory=list, repr=False)
+    total: int | None = None
+    span_s: tuple[float, float] | None = None
+    in_memory: list[Event] | None = field(default=None, repr=False)
+    source: Callable[[Log, tuple[type, ...] | None], Iterator[Event]] | None = field(default=None, repr=False)
 
     @property
     def robot_name(self) -> str | None:
@@ -81,105 +89,48 @@ class Log:
         return self.metadata.get("robot") or (self.robot.name if self.robot else None)
 
     @property
+    def event_list(self) -> list[Event]:
+        """Every event in memory (a bag is read once, on first use; streaming callers use ``events()``)."""
+        if self.in_memory is None:
+            self.in_memory = list(self.source(self, None)) if self.source is not None else []
+        return self.in_memory
+
+    @event_list.setter
+    def event_list(self, events: list[Event]) -> None:
+        self.in_memory = events
+
+    @property
     def start_s(self) -> float:
-        return self.event_list[0].t if self.event_list else 0.0
+        """Time of the first event (in memory), else of the first message in the header, s."""
+        if self.in_memory is not None or self.span_s is None:
+            return self.in_memory[0].t if self.in_memory else 0.0
+        return self.span_s[0]
 
     @property
     def duration_s(self) -> float:
-        """Time from the first to the last event, s."""
-        return self.event_list[-1].t - self.event_list[0].t if self.event_list else 0.0
+        """Time from the first to the last event (in memory), else message span of the header, s."""
+        if self.in_memory is not None or self.span_s is None:
+            return self.in_memory[-1].t - self.in_memory[0].t if self.in_memory else 0.0
+        return self.span_s[1] - self.span_s[0]
 
-    def events(self) -> Iterator[Event]:
-        """The events in time order; then raises ``damage`` if any (unless ``recover``)."""
-        yield from self.event_list
+    def events(self, kinds: tuple[type, ...] | None = None) -> Iterator[Event]:
+        """The events (only those of ``kinds`` if given: a bag then decodes only their topics) in
+        time order; then raises ``damage`` if any (unless ``recover``)."""
+        if self.in_memory is not None or self.source is None:
+            for event in self.in_memory or []:
+                if kinds is None or isinstance(event, kinds):
+                    yield event
+        else:
+            yield from self.source(self, kinds)
         if self.damage is not None and not self.recover:
             raise self.damage
 
-
-# --- reading raw messages --------------------------------------------------------------------
-
-@dataclass
-class _Raw:
-    messages: list[RawMessage] = field(default_factory=list)
-    counts: Counter = field(default_factory=Counter)
-    total: int | None = None
-    damage: str | None = None
-    warnings: list[str] = field(default_factory=list)
-
-
-def _read_anyreader(path: Path, out: _Raw) -> None:
-    from rosbags.highlevel import AnyReader
-
-    with AnyReader([path]) as reader:
-        wanted = [c for c in reader.connections if c.msgtype in DECODED_TYPES]
-        for conn in reader.connections:
-            if conn.msgtype not in DECODED_TYPES:
-                out.counts[conn.topic] += conn.msgcount
-        out.total = reader.message_count
-        for conn, t_ns, data in reader.messages(connections=wanted):
-            out.messages.append(RawMessage(conn.topic, conn.msgtype, int(t_ns), data, ros1=not reader.is2))
-            out.counts[conn.topic] += 1
-
-
-def _read_stream(files: list[Path], walker: Callable[[Path], Iterator[RawMessage]], out: _Raw) -> None:
-    for file in files:
-        try:
-            for msg in walker(file):
-                out.counts[msg.topic] += 1
-                if msg.msgtype in DECODED_TYPES:
-                    out.messages.append(msg)
-        except StreamEnd as exc:
-            out.warnings.append(f"{file.name}: {exc}; all complete records were read by scanning")
-        except StreamDamage as exc:
-            out.damage = f"{file.name}: {exc}"
-            return
-
-
-def _sniff(path: Path) -> bytes:
-    with path.open("rb") as fh:
-        return fh.read(len(ROS1_MAGIC))
-
-
-def _read_raw(path: Path) -> tuple[str, _Raw]:
-    """Read every message of a supported log; (format name, raw messages and damage)."""
-    if not path.exists():
-        raise LogError(f"{path}: no such file or directory")
-    if path.is_file() and path.suffix == ".db3":
-        path = path.parent
-    mcaps: list[Path] = []
-    if path.is_dir():
-        fmt, any_ok = "rosbag2", (path / "metadata.yaml").is_file()
-        mcaps = sorted(path.glob("*.mcap"))
-        if not any_ok and not mcaps:
-            raise LogError(f"{path}: not a rosbag2 directory (no metadata.yaml, no .mcap file)")
-        walker: Callable[[Path], Iterator[RawMessage]] | None = stream_mcap if mcaps else None
-        files = mcaps
-    else:
-        magic = _sniff(path)
-        if magic.startswith(MCAP_MAGIC):
-            fmt, any_ok, walker = "mcap", False, stream_mcap
-        elif magic == ROS1_MAGIC:
-            fmt, any_ok, walker = "rosbag1", path.suffix == ".bag", stream_rosbag1
-        else:
-            raise LogError(f"{path}: not a supported log (expected a ROS 1 .bag, an MCAP file or a rosbag2 "
-                           f"directory; the file starts with {magic[:8]!r})")
-        files = [path]
-    out = _Raw()
-    if any_ok:
-        try:
-            _read_anyreader(path, out)
-            return fmt, out
-        except Exception as exc:  # noqa: BLE001 - rosbags raises many types on damaged files
-            reason = f"{type(exc).__name__}: {exc}"
-            if walker is None:
-                out.damage = f"rosbags stopped reading ({reason})"
-                return fmt, out
-            out = _Raw(total=out.total, warnings=[f"indexed read failed ({reason}); scanning records instead"])
-    try:
-        _read_stream(files, walker, out)  # type: ignore[arg-type]
-    except ValueError as exc:
-        raise LogError(f"{path}: {exc}") from None
-    return fmt, out
+    def has_events(self, kind: type) -> bool:
+        """Whether the log has events of ``kind`` (from the topic counts for a bag: nothing is read)."""
+        topic_kinds = getattr(self.source, "kinds", None)   # io.bag_source.BagSource: topic -> event type
+        if self.in_memory is not None or topic_kinds is None:
+            return any(isinstance(e, kind) for e in self.in_memory or [])
+        return any(topic_kinds.get(t) is kind and n for t, n in self.counts.items())
 
 
 # --- decoding to events ----------------------------------------------------------------------
@@ -221,113 +172,65 @@ def topic_map_for(robot: Robot | None, topic_map: Mapping[str, str] | None) -> d
     return out
 
 
-class _Decoder:
-    def __init__(self, log: Log, mapping: dict[str, str]) -> None:
-        self.log, self.mapping = log, mapping
-        self.ts2, self._ts1 = rm.typestore(TYPESTORE), None
-
-    @property
-    def ts1(self) -> Any:
-        """The ROS 1 typestore, built on the first ROS 1 message (a ROS 2 log never needs it)."""
-        if self._ts1 is None:
-            from rosbags.typesys import Stores
-
-            self._ts1 = rm.typestore(Stores.ROS1_NOETIC)
-        return self._ts1
-
-    def deserialize(self, raw: RawMessage) -> Any:
-        if raw.ros1:
-            return self.ts1.deserialize_ros1(raw.data, raw.msgtype)
-        return self.ts2.deserialize_cdr(raw.data, raw.msgtype)
-
-    def drop(self, reason: str, n: int = 1) -> None:
-        self.log.dropped[reason] = self.log.dropped.get(reason, 0) + n
-
-    def event(self, raw: RawMessage, msg: Any) -> Event | None:
-        """The event of one deserialized message, or None (skipped/dropped, counted)."""
-        topic, typ, sensor = raw.topic, raw.msgtype, self.mapping.get(raw.topic)
-        header = getattr(msg, "header", None)
-        ns = rm.stamp_ns(header.stamp) if header is not None else 0
-        t = (ns or raw.log_time_ns) / rm.NS_PER_S
-        if typ == rm.POINTCLOUD2 and sensor is not None and sensor not in (WHEEL, GROUND_TRUTH, ODOMETRY):
-            try:
-                pts, bad = decode_pointcloud2(msg)
-            except PointCloudError as exc:
-                self.drop(f"{topic}: {exc}")
-                return None
-            if bad:
-                self.drop("non-finite points", bad)
-            return RadarFrame(t=t, sensor=sensor, points=pts)
-        if typ == rm.JOINT_STATE and sensor == WHEEL:
-            try:
-                return rm.wheel_speeds(msg, t)
-            except ValueError as exc:
-                self.drop(f"{topic}: {exc}")
-                return None
-        if typ == rm.ODOMETRY and sensor in (GROUND_TRUTH, ODOMETRY):
-            x, y, yaw = rm.pose_of(msg)
-            return (GroundTruthPose if sensor == GROUND_TRUTH else OdometryPose)(t=t, x=x, y=y, yaw=yaw)
-        if typ == rm.LASER_SCAN and (sensor is not None or topic == SCAN_TOPIC):
-            return LaserScan(t=t, sensor=sensor or header.frame_id or "laser", angle_min=float(msg.angle_min),
-                             angle_increment=float(msg.angle_increment),
-                             ranges=np.asarray(msg.ranges, dtype=np.float64))
-        if typ == rm.TF_MESSAGE and topic == TF_STATIC_TOPIC:
-            for tf in msg.transforms:
-                self.log.extrinsics[tf.child_frame_id] = rm.transform_matrix(tf.transform)
-                self.log.tf_parent[tf.child_frame_id] = tf.header.frame_id
-            return None
-        self.log.skipped[topic] = self.log.skipped.get(topic, 0) + 1
-        return None
+REORDER_S = 1.0  # s, time-order buffer of a bag stream: our recordings and ti_mmwave_rospkg bags are in
+                 # receive-time order with header stamps at (or, stamp 0, equal to) receive time
 
 
 def open_log(path: str | Path, robot: Robot | str | Path | None = None,
-             topic_map: Mapping[str, str] | None = None, *, recover: bool = False) -> Log:
-    """Read the log at ``path`` (see the module doc). Raises :class:`LogError` when nothing can be
-    read; damage part-way is kept in ``Log.damage`` and raised by ``Log.events()`` unless ``recover``."""
+             topic_map: Mapping[str, str] | None = None, *, recover: bool = False,
+             reorder_s: float = REORDER_S) -> Log:
+    """Open the log at ``path`` (see the module doc): reads the header, the metadata and the static
+    transforms; a bag's events are streamed by ``Log.events()``. Raises :class:`LogError` when
+    nothing can be read; damage part-way is kept in ``Log.damage`` and raised by ``Log.events()``
+    after the last good event unless ``recover``."""
     path = Path(path)
     from mmwave_slam.io import carmen  # CARMEN .clf/.log(.bz2/.gz): its own reader (robot default carmen_lidar)
+    from mmwave_slam.io.bag_source import (BagSource, Decoder, Header, event_kind, header_indexed,
+                                           header_prefix, locate)
 
     if path.is_file() and carmen.is_carmen_path(path):
         return carmen.read_carmen(path, robot, recover=recover)
-    fmt, raw = _read_raw(path)
-    log = Log(path=path, format=fmt, recover=recover, warnings=list(raw.warnings))
-    log.counts = dict(raw.counts)
-    log.skipped = {t: n for t, n in raw.counts.items() if n and t not in {m.topic for m in raw.messages}}
-    decoder: _Decoder | None = None
-    for msg in (m for m in raw.messages if m.topic == META_TOPIC and m.msgtype == rm.STRING):
-        decoder = decoder or _Decoder(log, {})
+    fmt, rpath, files, walker, indexed = locate(path)
+    head, failed = Header(), None
+    if indexed:
         try:
-            log.metadata.update(json.loads(decoder.deserialize(msg).data))
+            header_indexed(rpath, head)
+        except Exception as exc:  # noqa: BLE001 - rosbags raises many types on damaged files
+            failed, indexed = f"{type(exc).__name__}: {exc}", False
+            head = Header(total=head.total)
+            if walker is not None:
+                head.warnings.append(f"indexed read failed ({failed}); scanning records instead")
+    counted = indexed
+    if not indexed and walker is not None:
+        try:
+            counted = header_prefix(files, walker, head)
+        except ValueError as exc:
+            raise LogError(f"{path}: {exc}") from None
+    log = Log(path=path, format=fmt, recover=recover, warnings=list(head.warnings), counts=dict(head.counts))
+    if failed is not None and walker is None:
+        log.damage = LogTruncated(path, 0, head.total, 0.0, f"rosbags stopped reading ({failed})")
+        return log
+    side = Decoder(log, {})
+    for msg in (m for m in head.side if m.topic == META_TOPIC and m.msgtype == rm.STRING):
+        try:
+            log.metadata.update(json.loads(side.deserialize(msg).data))
         except Exception as exc:  # noqa: BLE001 - damaged metadata is reported, not fatal
             log.warnings.append(f"metadata message unreadable: {exc}")
     log.robot = load_robot(robot) if isinstance(robot, (str, Path)) else robot
     if log.robot is None and log.metadata:
         log.robot = _robot_from_metadata(log.metadata, log.warnings)
     mapping = topic_map_for(log.robot, topic_map)
-    if raw.counts:
-        log.warnings += [f"topic '{t}' of the topic map is not in the log" for t in (topic_map or {}) if t not in raw.counts]
-    decoder = _Decoder(log, mapping)
-    events: list[Event] = []
-    times = [m.log_time_ns for m in raw.messages]
-    first = min(times, default=0)
-    if raw.damage is not None:  # the file itself is cut or corrupt: all messages before were read
-        log.damage = LogTruncated(path, sum(raw.counts.values()), raw.total,
-                                  (max(times, default=first) - first) / rm.NS_PER_S, raw.damage)
-    total = len(raw.messages)
-    for i in range(total):
-        msg, raw.messages[i] = raw.messages[i], None   # the raw bytes are freed as they are decoded (peak RSS)
-        if msg.topic == META_TOPIC and msg.msgtype == rm.STRING:
-            continue
+    if counted:
+        log.warnings += [f"topic '{t}' of the topic map is not in the log" for t in (topic_map or {}) if t not in log.counts]
+    for msg in (m for m in head.side if m.topic == TF_STATIC_TOPIC):
         try:
-            decoded = decoder.deserialize(msg)
-        except Exception as exc:  # noqa: BLE001 - any deserializer failure means corrupt bytes
-            reason = f"message on {msg.topic} ({msg.msgtype}) does not deserialize: {type(exc).__name__}: {exc}"
-            reached = (max(times[:i], default=first) - first) / rm.NS_PER_S
-            log.damage = LogTruncated(path, i, total, reached, reason)
-            break
-        event = decoder.event(msg, decoded)
-        if event is not None:
-            events.append(event)
-    events.sort(key=lambda e: e.t)
-    log.event_list = events
+            side.event(msg, side.deserialize(msg))
+        except Exception as exc:  # noqa: BLE001 - damaged transforms are reported, not fatal
+            log.warnings.append(f"tf_static message unreadable: {exc}")
+    kinds = {t: event_kind(t, typ, mapping.get(t)) for t, typ in head.types.items()}
+    skipped = {t: n for t, n in head.counts.items() if n and head.types.get(t) not in DECODED_TYPES}
+    log.skipped = dict(skipped)
+    log.total = sum(head.counts[t] for t, k in kinds.items() if k is not None) if counted else None
+    log.span_s = (head.span_ns[0] / rm.NS_PER_S, head.span_ns[1] / rm.NS_PER_S) if head.span_ns else None
+    log.source = BagSource(rpath, files, walker, indexed, mapping, kinds, skipped, counted, reorder_s, len(head.side))
     return log
