@@ -10,9 +10,10 @@ After each graph update, :meth:`LoopCloser.search` looks for keyframes the newes
 
 Each candidate is verified by registering the newest keyframe's local cloud (itself and its
 ``submap_keyframes`` predecessors, in its frame) against the candidate's submap (the candidate
-and its neighbours on both sides, in the candidate's frame) with planar point-to-line ICP
-(:func:`.loop_verify.register`) from several starts. It is accepted on fitness (share of points with a partner within
-``max_correspondence``), inlier RMSE and uniqueness (no distinct solution of similar fitness:
+and its neighbours on both sides, plus with ``submap: space`` the keyframes near it in space,
+:meth:`LoopCloser.submap_keys`; in the candidate's frame) with planar point-to-line ICP
+(:func:`.loop_verify.register`) from several starts. It is accepted on fitness (share of points
+with a partner within ``max_correspondence``), inlier RMSE and uniqueness (no distinct solution of similar fitness:
 a corridor seen from two places along it). An accepted loop enters iSAM2 with the configured
 robust kernel; when its Gaussian chi2 after re-optimization exceeds ``residual_chi2`` it is
 removed again. Every candidate leaves a :class:`LoopRecord` (accepted or why not).
