@@ -22,6 +22,10 @@ def test_lidar_profile_validates():
     assert cfg.frontend.merge.accumulate.scans == 1 and radar.frontend.merge.accumulate.scans > 1
     assert cfg.frontend.icp.max_range >= 20.0 > radar.frontend.icp.max_range
     assert cfg.backend.keyframes.max_interval is None
+    # reversed revisits of a 180 deg laser need spatial loop submaps of the candidate's own pass (docs/carmen.md
+    # "Loops on reversed revisits"); the radar profiles keep the sequential ones
+    lc = cfg.backend.loop_closure
+    assert lc.submap == "space" and lc.submap_span is not None and radar.backend.loop_closure.submap == "sequence"
     # everything else is the radar file's (only LIDAR-marked keys differ)
     assert cfg.mapping == radar.mapping and cfg.backend.graph == radar.backend.graph
 
