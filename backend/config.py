@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from mmwave_slam.configs import SLAM_CONFIG, load_section
 from mmwave_slam.configs.robot import Strict
@@ -146,12 +146,35 @@ class LoopClosureConfig(Strict):
     min_degeneracy_ratio: float = Field(0.0, ge=0, le=1, description="position information ratio below which a match is refused")
 
 
+class ReducedGraphConfig(Strict):
+    """Reduced pose graph (backend/reduced_graph.py; Johannsson et al., ICRA 2013): a keyframe that
+    falls on a place an existing node covers is attached to that node instead of becoming one."""
+
+    enabled: bool = Field(False, description="attach keyframes to existing nodes (the graph grows with the area)")
+    merge_distance: float = Field(0.15, gt=0, description="m; a node this close to the predicted pose may take it")
+    merge_angle: float = Field(0.15, gt=0, description="rad; and its yaw this close")
+    max_correction: float = Field(0.1, gt=0, description="m the registration may move the keyframe from the prediction")
+    max_correction_angle: float = Field(0.05, gt=0, description="rad the registration may turn it")
+    fuse_chi2: float = Field(16.27, gt=0, description="chi2 (3 dof) between a new edge and the one it is fused with")
+
+
 class BackendConfig(Strict):
     kinematics: KinematicsConfig = KinematicsConfig()
     optimize: OptimizeConfig = OptimizeConfig()
     keyframes: KeyframeConfig = KeyframeConfig()
     graph: GraphConfig = GraphConfig()
     loop_closure: LoopClosureConfig = LoopClosureConfig()
+    reduced_graph: ReducedGraphConfig = ReducedGraphConfig()
+
+    @model_validator(mode="after")
+    def _merge_below_keyframe_spacing(self) -> "BackendConfig":
+        """A keyframe admitted for its distance or turn must not fall within merge range of the node
+        just behind it, or exploring would never add nodes."""
+        rg, kf = self.reduced_graph, self.keyframes
+        if rg.enabled and (rg.merge_distance >= kf.min_distance or rg.merge_angle >= kf.min_rotation):
+            raise ValueError(f"reduced_graph.merge_distance/merge_angle ({rg.merge_distance} m, {rg.merge_angle} rad) "
+                             f"must be below keyframes.min_distance/min_rotation ({kf.min_distance} m, {kf.min_rotation} rad)")
+        return self
 
 
 def load_backend_config(path: str | Path | None = None) -> BackendConfig:

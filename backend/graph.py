@@ -1,7 +1,8 @@
 """The online pose graph: gtsam iSAM2 over keyframe poses (``gtsam.Pose2``, keys 0, 1, ...).
 
 Factors: a prior on the first pose (gauge), ``BetweenFactorPose2`` for wheel odometry, ICP
-odometry, Doppler increments and loop closures (loops behind a robust kernel). Measurements are
+odometry, Doppler increments, loop closures (loops behind a robust kernel) and the fused
+node-to-node "odometry" edges of the reduced graph (backend/reduced_graph.py). Measurements are
 ``(dx m, dy m, dyaw rad)`` of pose j in the frame of pose i with a 3 x 3 covariance *in the frame
 of pose i* (the convention of ``WheelOdometry.increment_with_covariance`` and ``IcpStep``); they
 are rotated into gtsam's tangent (frame of pose j, order x, y, yaw) here.
@@ -34,7 +35,7 @@ from mmwave_slam.backend.g2o import write_g2o
 from mmwave_slam.backend.kinematics import tangent_covariance
 from mmwave_slam.backend.optimize import OptimizeResult, optimize_graph
 
-KINDS = ("prior", "wheel", "icp", "doppler", "loop")
+KINDS = ("prior", "wheel", "icp", "doppler", "loop", "odometry")
 
 
 MAX_FAILURES_KEPT = 50   # failure messages kept in PoseGraph.failures (all are counted)

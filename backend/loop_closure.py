@@ -255,6 +255,13 @@ def downsample(xy: np.ndarray, voxel: float) -> np.ndarray:
     return sums / counts[:, None]
 
 
+def join_clouds(ref, poses, clouds: list[np.ndarray], voxel: float) -> np.ndarray:
+    """Planar clouds (each (N, 2) in its pose's frame; ``poses`` (K, 3)) in the frame of pose ``ref``,
+    joined and thinned by :func:`downsample` (``voxel`` m)."""
+    parts = [transform_xy(se2(relative_pose(ref, p)), xy) for p, xy in zip(poses, clouds)]
+    return downsample(np.concatenate(parts), voxel) if parts else np.zeros((0, 2))
+
+
 class LoopCloser:
     """Finds, verifies and inserts loop closures into a :class:`PoseGraph` (see module docstring).
 
@@ -288,13 +295,14 @@ class LoopCloser:
             xy = self.stored_xy(key)
         return xy
 
-    def add_keyframe(self, kf: Keyframe) -> None:
-        """Register a keyframe (keys must come in order 0, 1, ...) and store its scan context."""
+    def add_keyframe(self, kf: Keyframe, cloud: np.ndarray | None = None) -> None:
+        """Register a keyframe (keys must come in order 0, 1, ...) and store its scan context (of
+        ``cloud``, (N, 2) in its frame, default :meth:`local_cloud` on wheel odometry)."""
         if kf.key != len(self.keyframes):
             raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self.keyframes)}")
         self.keyframes.append(kf)
         self._travelled.append(kf.travelled)
-        self.places.add(kf.key, self.local_cloud(kf.key, odometry=True))
+        self.places.add(kf.key, self.local_cloud(kf.key, odometry=True) if cloud is None else cloud)
 
     def local_cloud(self, key: int, odometry: bool = False) -> np.ndarray:
         """Planar points (N, 2) of keyframe ``key`` and its predecessors, in its frame (their
@@ -307,9 +315,10 @@ class LoopCloser:
         k = self.config.submap_keyframes
         return self._join(range(max(0, key - k), min(len(self.keyframes), key + k + 1)), key, False)
 
-    def search(self, key: int | None = None) -> list[LoopRecord]:
-        """Search loops for keyframe ``key`` (default the newest, already in the updated graph);
-        inserts accepted loops and returns the records of this search."""
+    def search(self, key: int | None = None, query_xy: np.ndarray | None = None) -> list[LoopRecord]:
+        """Search loops for keyframe ``key`` (default the newest, already in the updated graph) with
+        ``query_xy`` ((N, 2) in its frame, default :meth:`local_cloud`); inserts accepted loops and
+        returns the records of this search."""
         cfg = self.config
         key = len(self.keyframes) - 1 if key is None else key
         if not cfg.enabled or key < self._next_search:
@@ -322,7 +331,7 @@ class LoopCloser:
             return []
         self._next_search = key + cfg.min_interval
         self.searches += 1
-        query_xy = self.local_cloud(key)
+        query_xy = self.local_cloud(key) if query_xy is None else query_xy
         if len(query_xy) < cfg.min_points:
             self.sparse += 1
             return []
@@ -333,6 +342,23 @@ class LoopCloser:
             self._next_search = key + max(cfg.min_interval, cfg.interval_after_loop)
         self.records.extend(out)
         return out
+
+    def register_to(self, key: int, query_xy: np.ndarray, guess) -> tuple[str, np.ndarray, np.ndarray | None, float, float]:
+        """Verify ``query_xy`` ((N, 2) in its own frame) on keyframe ``key``'s submap from ``guess``
+        (its pose in ``key``'s frame) with :func:`verify` and the search's starts, graph untouched.
+        Returns (reason, pose, covariance, fitness, rmse) as :func:`verify`; a submap still missing
+        later neighbours is built but not cached."""
+        cfg = self.config
+        if len(query_xy) < cfg.min_points:
+            return "too_few_points", np.asarray(guess, dtype=np.float64), None, 0.0, float("nan")
+        if key + cfg.submap_keyframes < len(self.keyframes):
+            target = self._target(key)
+        else:
+            xy = self.submap(key)
+            target = _Target.build(xy, cfg) if len(xy) >= cfg.min_points else None
+        if target is None:
+            return "too_few_points", np.asarray(guess, dtype=np.float64), None, 0.0, float("nan")
+        return verify(query_xy, target, self._guesses(np.asarray(guess, dtype=np.float64)), cfg)
 
     def counts(self) -> dict[str, int]:
         """Candidates per outcome (every reason listed, zeros included)."""
@@ -355,9 +381,7 @@ class LoopCloser:
             poses = np.array([self.keyframes[k].odom for k in keys])
         else:
             poses = self.graph.poses()[keys]
-        ref = poses[keys.index(frame)]
-        parts = [transform_xy(se2(relative_pose(ref, p)), self.keyframe_xy(k)) for k, p in zip(keys, poses)]
-        return downsample(np.concatenate(parts), self.config.voxel_size) if parts else np.zeros((0, 2))
+        return join_clouds(poses[keys.index(frame)], poses, [self.keyframe_xy(k) for k in keys], self.config.voxel_size)
 
     def _target(self, key: int) -> _Target | None:
         """The cached registration target of keyframe ``key``'s submap (None: too few points)."""

@@ -34,6 +34,7 @@ from mmwave_slam.backend.keyframe_store import ScanStore
 from mmwave_slam.backend.keyframes import Keyframe, KeyframeSelector, planar_xy
 from mmwave_slam.backend.kinematics import relative_pose
 from mmwave_slam.backend.loop_closure import LoopCloser, LoopRecord
+from mmwave_slam.backend.reduced_graph import ReducedGraph
 from mmwave_slam.configs.robot import Robot, Strict
 from mmwave_slam.frontend.config import FrontendConfig
 from mmwave_slam.frontend.icp import IcpStep, compose
@@ -104,8 +105,9 @@ class OnlineBackend:
         self.wheel_fallbacks = 0   # keyframes re-added on the wheel factor after a failed update
         self.bridged = 0           # keyframes that entered only on the weak bridge factor
 
-    def add(self, item: KeyframeInput, search_loops: bool = True) -> np.ndarray:
-        """Add the keyframe's pose and factors, update iSAM2, search loops; returns its pose (map)."""
+    def add(self, item: KeyframeInput, search_loops: bool = True, cloud: np.ndarray | None = None) -> np.ndarray:
+        """Add the keyframe's pose and factors, update iSAM2, search loops; returns its pose (map).
+        ``cloud``: the local cloud of its scan context (default the loop closer's)."""
         kf, graph = item.keyframe, self.graph
         if kf.key == 0:
             graph.add_pose(0, kf.odom)
@@ -133,7 +135,7 @@ class OnlineBackend:
                 self.wheel_fallbacks += 1
             except GraphUpdateError:   # still rolled back: bridge the key so later keyframes connect
                 self._bridge(kf.key, item.wheel_delta)
-        self.loops.add_keyframe(kf)
+        self.loops.add_keyframe(kf, cloud)
         if search_loops:
             self.loops.search(kf.key)
         return graph.latest
@@ -157,6 +159,8 @@ class GraphBackend:
         self.config = config
         self.selector = KeyframeSelector(config.keyframes)
         self.online = OnlineBackend(config)
+        #: the reduced pose graph when ``backend.reduced_graph.enabled`` (graph keys are then node ids)
+        self.reduced = ReducedGraph(self.online, config.reduced_graph) if config.reduced_graph.enabled else None
         self.keyframe_candidates: list[int] = []
         self._since: list[Candidate] = []
 
@@ -190,17 +194,43 @@ class GraphBackend:
         Touches only the graph and the loop closer (safe on a worker thread, one at a time)."""
         kf, icp = item.keyframe, item.icp
         start = time.perf_counter()
-        self.online.add(item, search_loops=False)
-        mid = time.perf_counter()
-        loops = self.online.loops.search(kf.key)
+        if self.reduced is None:
+            self.online.add(item, search_loops=False)
+            mid = time.perf_counter()
+            loops = self.online.loops.search(kf.key)
+        else:
+            node = self.reduced.add(item)
+            mid = time.perf_counter()
+            loops = self.reduced.search(node)
         end = time.perf_counter()
         self.keyframe_candidates.append(cand.index)
-        return KeyframeUpdate(kf.key, cand.index, cand.t, self.graph.latest, kf, icp, loops,
+        return KeyframeUpdate(kf.key, cand.index, cand.t, self.latest(), kf, icp, loops,
                               (mid - start) * 1e3, (end - mid) * 1e3)
 
-    def poses(self) -> dict[int, np.ndarray]:
-        """Current iSAM2 estimate of every keyframe (key -> (x, y, yaw))."""
-        return dict(zip(self.graph.keys, self.graph.poses()))
+    def poses(self, values=None) -> dict[int, np.ndarray]:
+        """Every keyframe's pose (key -> (x, y, yaw)): the current iSAM2 estimate, or from the graph
+        poses in ``values`` (gtsam.Values of the graph's keys, e.g. a batch result)."""
+        if self.reduced is not None:
+            return self.reduced.poses(values)
+        poses = dict(zip(self.graph.keys, self.graph.poses()))
+        return poses if values is None else {k: as_array(values.atPose2(k)) for k in poses}
+
+    def latest(self) -> np.ndarray:
+        """The newest keyframe's pose (map) after the last update."""
+        return self.graph.latest if self.reduced is None else self.reduced.latest()
+
+    def graph_poses(self, poses: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """Keyframe poses (key -> pose) -> poses of the graph's keys (the same without the reduced graph)."""
+        return poses if self.reduced is None else self.reduced.node_poses(poses)
+
+    def set_scan_source(self, keyframe_xy: Callable[[int], np.ndarray]) -> None:
+        """Where the loop closer (and the reduced graph) read a keyframe's planar points (key -> (N, 2))
+        once its ``xy`` was released."""
+        if self.reduced is None:
+            self.loops.stored_xy = keyframe_xy
+        else:
+            self.reduced.keyframe_xy = keyframe_xy
+            self.loops.stored_xy = self.reduced.node_xy
 
     def loop_counts(self) -> dict[str, int]:
         """Loop candidates per outcome ("accepted" or the reason of rejection)."""
@@ -231,7 +261,7 @@ class SlamPipeline:
         self._pending: deque[tuple[Future, Candidate]] = deque()   # on the worker, oldest first
         self.store = ScanStore(cache=config.pipeline.scan_cache)
         self._keyframe_candidate: dict[int, int] = {}               # keyframe key -> candidate index
-        self.backend.loops.stored_xy = lambda key: planar_xy(self.keyframe_scan(key))
+        self.backend.set_scan_source(lambda key: planar_xy(self.keyframe_scan(key)))
 
     # --- feeding -----------------------------------------------------------------------------
 
@@ -270,7 +300,7 @@ class SlamPipeline:
         if poses and self.config.pipeline.batch_at_end and len(poses) > 1:
             try:
                 result = self.backend.graph.batch_optimize(self.config.backend.optimize)
-                poses = {k: as_array(result.values.atPose2(k)) for k in poses}
+                poses = self.backend.poses(result.values)
             except Exception as exc:  # noqa: BLE001 - keep the iSAM2 estimate
                 self._error("graph", "batch", exc)
         self.final_poses = poses
@@ -315,7 +345,7 @@ class SlamPipeline:
         except ValueError:
             rel = np.zeros(3)
         rel = self.frontend.calibration.apply(rel, np.zeros((3, 3)))[0]   # wheel scales once confident
-        return compose(self.backend.graph.latest if self.final_poses is None else self.final_poses[last.key], rel)
+        return compose(self.backend.latest() if self.final_poses is None else self.final_poses[last.key], rel)
 
     @property
     def keyframes(self) -> list[tuple[int, float, np.ndarray, object]]:

@@ -160,6 +160,21 @@ backend:
     degenerate_ratio: 0.0
     weak_variance: 1.0
     min_degeneracy_ratio: 0.0
+  reduced_graph:
+    # Reduced pose graph (Johannsson, Kaess, Fallon, Leonard, ICRA 2013; docs/backend.md "Reduced pose
+    # graph"): a keyframe whose predicted pose is within merge_distance / merge_angle of an existing node
+    # and whose local cloud registers on that node's submap (loop_closure verification) is attached to
+    # the node; the odometry since the last node becomes (or is fused into) a node-to-node factor.
+    enabled: false
+    # Below keyframes.min_distance / min_rotation (0.2 m, 0.2 rad), so driving on new ground adds nodes
+    # while a revisit (nodes every 0.2 m along the route: nearest within 0.1 m along it) attaches.
+    merge_distance: 0.15
+    merge_angle: 0.15
+    # Attach only where the graph already agrees with the scans (engineering choice, ~2 sigma of a
+    # registration): a larger correction is a loop still to close, so the keyframe becomes a node.
+    max_correction: 0.1
+    max_correction_angle: 0.05
+    fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
 frontend:
   merge:
     # Radar frames collected per merged scan, s: the thesis's pointcloud_to_laserscan scan_time 0.1 s.

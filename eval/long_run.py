@@ -106,7 +106,8 @@ def run_long(run: SimulatedRun, config: SlamConfig | None = None, window_s: floa
     smap = SlamMap(cfg.mapping).attach(pipe)
     graph = pipe.backend.graph
     upd_index: list[int] = []      # len(graph.update_seconds) after each keyframe's add
-    pipe.on_keyframe.append(lambda u: upd_index.append(len(graph.update_seconds)))
+    nodes: list[int] = []          # graph nodes after each keyframe (= keyframes without the reduced graph)
+    pipe.on_keyframe.append(lambda u: (upd_index.append(len(graph.update_seconds)), nodes.append(len(graph.keys))))
     dur = run.duration_s
     edges = {"quarter": np.linspace(0.0, dur, quarters + 1)[1:],
              "window": np.append(np.arange(window_s, dur - 1e-9, window_s), dur)}
@@ -142,12 +143,16 @@ def run_long(run: SimulatedRun, config: SlamConfig | None = None, window_s: floa
         hi[-1] = np.inf                                  # the last row takes the end-of-data keyframes
         rows[k] = [_row(a, b, upd_t, upd_ms, kf_t, graph_ms, loop_ms, loop_t, err_t, err_final, err_online, m)
                    for a, b, m in zip(lo, hi, marks[k])]
+        for r, b in zip(rows[k], hi):    # graph nodes and factors when the window ends
+            r["nodes"] = int(nodes[int(np.searchsorted(kf_t, b)) - 1]) if len(nodes) and kf_t[0] < b else 0
         rows[k][-1]["t1_s"] = float(e[-1])
     return {"world": run.world_name, "robot": run.robot_name, "seed": run.seed, "duration_s": dur,
             "route_at_end": run.config.motion.at_route_end, "events": len(run.events),
             "pipeline_wall_s": wall, "pipeline_cpu_s": cpu, "real_time_factor": dur / wall,
             "real_time_factor_cpu": dur / cpu if cpu > 0 else None,
-            "keyframes": len(pipe.updates), "isam_updates": int(upd_ms.size),
+            "keyframes": len(pipe.updates), "nodes": len(graph.keys), "factors": len(graph.factors()),
+            "reduced_graph": dict(pipe.backend.reduced.outcomes) if pipe.backend.reduced is not None else None,
+            "isam_updates": int(upd_ms.size),
             "isam_update_ms": _stats(upd_ms), "graph_ms_per_keyframe": _stats(graph_ms),
             "loop_ms_per_keyframe": _stats(loop_ms), "loops": pipe.backend.loop_counts(),
             "ate_rmse_final_m": _rmse(err_final), "ate_rmse_online_m": _rmse(err_online),
@@ -208,12 +213,12 @@ def _composition(run: SimulatedRun, pipe, smap: SlamMap) -> dict:
 
 def table(report: dict, part: str = "quarters") -> list[str]:
     """Text table of one breakdown (``quarters`` or ``windows``) of a report."""
-    head = (f"{'data s':>11} {'kf':>5} {'loops':>5} {'upd':>5} {'iSAM2 p50/p99/max ms':>22} "
+    head = (f"{'data s':>11} {'kf':>5} {'nodes':>5} {'loops':>5} {'upd':>5} {'iSAM2 p50/p99/max ms':>22} "
             f"{'loop p99':>8} {'ATE fin/onl m':>14} {'RSS MiB':>8} {'peak':>6}")
     lines = [head]
     for r in report[part]:
         s = r["isam_update_ms"]
-        lines.append(f"{r['t0_s']:5.0f}-{r['t1_s']:<5.0f} {r['keyframes']:5d} {r['loops_accepted']:5d} "
+        lines.append(f"{r['t0_s']:5.0f}-{r['t1_s']:<5.0f} {r['keyframes']:5d} {r.get('nodes', 0):5d} {r['loops_accepted']:5d} "
                      f"{s['n']:5d} {s['p50_ms']:7.2f}/{s['p99_ms']:6.1f}/{s['max_ms']:6.1f}  "
                      f"{r['loop_ms_per_keyframe']['p99_ms']:8.1f} "
                      f"{r['ate_rmse_final_m']:6.3f}/{r['ate_rmse_online_m']:6.3f} "
@@ -246,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "long_run.json").write_text(json.dumps(report, indent=1, default=float))
     print(f"{report['duration_s']:.0f} s {report['world']} / {report['robot']} seed {report['seed']}: "
-          f"{report['keyframes']} keyframes, {report['isam_updates']} iSAM2 updates, loops {report['loops']}, "
+          f"{report['keyframes']} keyframes, {report['nodes']} graph nodes, {report['factors']} factors, "
+          f"{report['isam_updates']} iSAM2 updates, loops {report['loops']}, "
           f"pipeline {report['pipeline_wall_s']:.0f} s wall / {report['pipeline_cpu_s']:.0f} s CPU "
           f"(simulation {sim_s:.0f} s)")
     for part in ("quarters", "windows"):

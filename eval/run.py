@@ -181,8 +181,8 @@ def write_outputs(pipe: SlamPipeline, smap: SlamMap, ctx: RunContext, out: Path)
             written.append(f"{name}.tum")
     if len(kf):
         values = gtsam.Values()
-        for k in keys:
-            values.insert(k, pose2(poses[k]))
+        for k, pose in pipe.backend.graph_poses({k: poses[k] for k in keys}).items():
+            values.insert(k, pose2(pose))
         write_g2o(pipe.backend.graph.nonlinear_graph(robust=False), values, out / "graph.g2o")
         smap.on_poses_changed(poses)
         smap.save(out / "map")

@@ -1,0 +1,279 @@
+"""Reduced pose graph (Johannsson, Kaess, Fallon, Leonard, ICRA 2013, "Temporally scalable visual
+SLAM using a reduced pose graph"): the graph grows with the explored area, not with time.
+
+Every keyframe either becomes a graph *node* (new ground) or is *attached* to an existing node n
+with an offset d (its pose in n's frame, from a verified registration of its local cloud on n's
+submap); its pose in ``map`` is pose(n) (+) d with the node's current estimate, recomputed whenever
+asked. The odometry since the last node the robot was at becomes one node-to-node factor (kind
+"odometry"), information-weighted-fused with the factor already between that pair (the old one is
+removed from iSAM2 through ``removeFactorIndices``), so the factor count stays bounded too.
+
+Keyframe k, with the odometry step s from keyframe k-1 (which sits at node a with offset d):
+D = d (+) s (pose of k in a's frame, first-order covariance), predicted = pose(a) (+) D. The node b
+nearest to ``predicted`` within ``merge_distance`` / ``merge_angle`` is the candidate; k attaches to b
+when its local cloud (k and its ``submap_keyframes`` predecessors, on wheel odometry) registers on
+b's submap (:meth:`LoopCloser.register_to`: fitness, RMSE, uniqueness), the registration moves it
+less than ``max_correction`` / ``max_correction_angle`` from the prediction, and (b != a) the factor
+a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). Otherwise k becomes node n:
+with the standard wheel + ICP factors of ``OnlineBackend`` when k-1 is node n-1 itself, else on one
+factor a -> n = D. Loops are searched for new nodes only (the loop closer sees the nodes).
+Poses (x m, y m, yaw rad) in ``map``; increments in the frame of their first pose with 3 x 3
+covariances in that frame (the convention of ``PoseGraph.add_between``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from array import array
+from collections import Counter, deque
+from typing import TYPE_CHECKING, Callable
+
+import gtsam
+import numpy as np
+
+from mmwave_slam.backend.candidates import compose_with_covariance
+from mmwave_slam.backend.config import ReducedGraphConfig
+from mmwave_slam.backend.graph import GraphUpdateError, pose2
+from mmwave_slam.backend.keyframes import Keyframe
+from mmwave_slam.backend.kinematics import relative_pose, tangent_covariance, wrap_angle
+from mmwave_slam.backend.loop_closure import LoopRecord, join_clouds
+from mmwave_slam.frontend.icp import compose
+
+if TYPE_CHECKING:
+    from mmwave_slam.backend.pipeline import KeyframeInput, OnlineBackend
+
+
+def invert(delta, cov) -> tuple[np.ndarray, np.ndarray]:
+    """Pose j in frame i (``delta``, covariance in frame i) -> pose i in frame j, covariance in frame j."""
+    x, y, th = (float(v) for v in delta)
+    c, s = np.cos(th), np.sin(th)
+    inv = np.array([-c * x - s * y, s * x - c * y, -th])
+    jac = np.array([[-c, -s, inv[1]], [s, -c, -inv[0]], [0.0, 0.0, -1.0]])
+    return inv, jac @ np.asarray(cov) @ jac.T
+
+
+def fuse(z1, c1, z2, c2) -> tuple[np.ndarray, np.ndarray, float]:
+    """Information-weighted fusion of two measurements of the same increment (covariances in the
+    frame of its start): the fused increment, its covariance, and the chi2 (3 dof) between the two.
+    Done in gtsam's tangent at ``z1`` (``z = z1 * Expmap(xi)``)."""
+    t1, t2 = tangent_covariance(z1, c1), tangent_covariance(z2, c2)
+    xi = np.asarray(gtsam.Pose2.Logmap(pose2(z1).between(pose2(z2))))
+    i1, i2 = np.linalg.inv(t1), np.linalg.inv(t2)
+    cf = np.linalg.inv(i1 + i2)
+    zf = pose2(z1).compose(gtsam.Pose2.Expmap(cf @ i2 @ xi))
+    out = np.array([zf.x(), zf.y(), zf.theta()])
+    chi2 = float(xi @ np.linalg.solve(t1 + t2, xi))
+    cf = 0.5 * (cf + cf.T)
+    return out, tangent_covariance([0.0, 0.0, -out[2]], cf), chi2
+
+
+def compose_many(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
+    """Poses (N, 3) each moved by its delta (N, 3, in the pose's frame); yaw wrapped."""
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    return np.column_stack([poses[:, 0] + c * deltas[:, 0] - s * deltas[:, 1],
+                            poses[:, 1] + s * deltas[:, 0] + c * deltas[:, 1],
+                            wrap_angle(poses[:, 2] + deltas[:, 2])])
+
+
+class ReducedGraph:
+    """Keyframes -> nodes or attachments of an :class:`OnlineBackend`'s graph (see the module doc).
+
+    Graph keys and loop-closer keys are node ids 0, 1, ...; keyframe keys are the selector's.
+    ``keyframe_xy(key)`` gives a keyframe's planar points once its ``xy`` was released (the
+    pipeline's scan store); per keyframe only a node id and an offset (32 bytes) are kept."""
+
+    def __init__(self, online: "OnlineBackend", config: ReducedGraphConfig):
+        self.online, self.config = online, config
+        self.graph, self.loops = online.graph, online.loops
+        self.node_keyframe = array("q")      # node id -> keyframe key
+        self._kf_node = array("q")           # keyframe key -> node id
+        self._kf_offset = array("d")         # keyframe key -> offset (x, y, yaw) in the node's frame
+        self._offset_cov = np.zeros((3, 3))  # covariance of the newest keyframe's offset
+        self._pairs: dict[tuple[int, int], tuple[int, np.ndarray, np.ndarray]] = {}  # (i<j) -> factor id, z, cov
+        self._window: deque[Keyframe] = deque(maxlen=self.loops.config.submap_keyframes + 1)
+        self._query = np.zeros((0, 2))
+        self.keyframe_xy: Callable[[int], np.ndarray] | None = None
+        self.outcomes: Counter = Counter()   # per keyframe: node / attached / refused_<why>; edges: fused / edges
+
+    # --- feeding -----------------------------------------------------------------------------
+
+    def add(self, item: "KeyframeInput") -> int | None:
+        """Place one keyframe (keys in order 0, 1, ...); returns the new node id, or None when the
+        keyframe was attached. Raises ValueError on a keyframe without its wheel increment."""
+        kf = item.keyframe
+        if kf.key != len(self._kf_node):
+            raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._kf_node)}")
+        self._window.append(kf)
+        self._query = self._local_cloud()
+        if kf.key == 0:
+            return self._chain_node(item)
+        if item.wheel_delta is None:
+            raise ValueError(f"keyframe {kf.key} has no wheel increment")
+        a = self._kf_node[-1]
+        d = np.asarray(self._kf_offset[-3:])
+        delta, cov = compose_with_covariance(d, self._offset_cov, *self._step(item))
+        delta[2] = wrap_angle(delta[2])
+        pose_a = self.graph.pose(a)
+        predicted = compose(pose_a, delta)
+        attached = self._attach(a, delta, cov, predicted)
+        if attached is not None:
+            node, offset, offset_cov = attached
+            self._place(node, offset, offset_cov)
+            self.outcomes["attached"] += 1
+            return None
+        if a == len(self.node_keyframe) - 1 and self.node_keyframe[a] == kf.key - 1:
+            return self._chain_node(item)
+        return self._edge_node(kf, a, delta, cov, compose(pose_a, delta))
+
+    def search(self, node: int | None) -> list[LoopRecord]:
+        """Loop search for a node just added (nothing for an attached keyframe)."""
+        return [] if node is None else self.loops.search(node, query_xy=self._query)
+
+    # --- reading -----------------------------------------------------------------------------
+
+    @property
+    def nodes(self) -> int:
+        return len(self.node_keyframe)
+
+    def poses(self, values: gtsam.Values | None = None) -> dict[int, np.ndarray]:
+        """Every keyframe's pose (key -> (x, y, yaw) in ``map``) from the current estimate or ``values``."""
+        n = self.nodes
+        if n == 0:
+            return {}
+        if values is None:
+            node_poses = self.graph.poses()
+        else:
+            node_poses = np.asarray(gtsam.utilities.extractPose2(values), dtype=np.float64).reshape(-1, 3)
+        nodes = np.frombuffer(self._kf_node, dtype=np.int64)
+        out = compose_many(node_poses[nodes], np.frombuffer(self._kf_offset, dtype=np.float64).reshape(-1, 3))
+        return dict(enumerate(out))
+
+    def latest(self) -> np.ndarray:
+        """The newest keyframe's pose (map) from the current estimate."""
+        return compose(self.graph.pose(self._kf_node[-1]), np.asarray(self._kf_offset[-3:]))
+
+    def node_poses(self, poses: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """Keyframe poses (key -> pose) -> the graph's node poses (node id -> its keyframe's pose)."""
+        return {n: poses[k] for n, k in enumerate(self.node_keyframe) if k in poses}
+
+    def place_of(self, key: int) -> tuple[int, np.ndarray]:
+        """(node id, offset (x, y, yaw) in the node's frame) of keyframe ``key``."""
+        return int(self._kf_node[key]), np.asarray(self._kf_offset[3 * key: 3 * key + 3])
+
+    # --- internals ---------------------------------------------------------------------------
+
+    def _step(self, item: "KeyframeInput") -> tuple[np.ndarray, np.ndarray]:
+        """Odometry increment k-1 -> k and covariance: ICP fused with the wheels when ICP is ok (ICP
+        alone with ``graph.wheels_with_icp`` false), the wheels otherwise."""
+        icp = item.icp
+        if icp is not None and icp.ok:
+            if self.graph.config.wheels_with_icp:
+                return icp.fused, icp.fused_covariance
+            return icp.delta, icp.covariance
+        return item.wheel_delta, item.wheel_covariance
+
+    def _attach(self, a: int, delta, cov, predicted) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """The node, offset and offset covariance the keyframe attaches to, or None (reason counted)."""
+        cfg = self.config
+        poses = self.graph.poses()
+        dist = np.hypot(poses[:, 0] - predicted[0], poses[:, 1] - predicted[1])
+        near = (dist <= cfg.merge_distance) & (np.abs(wrap_angle(poses[:, 2] - predicted[2])) <= cfg.merge_angle)
+        if not near.any():
+            self.outcomes["no_node_near"] += 1
+            return None
+        b = int(np.argmin(np.where(near, dist, np.inf)))
+        guess = relative_pose(poses[b], predicted)
+        reason, r, cov_r, _, _ = self.loops.register_to(b, self._query, guess)
+        if reason != "accepted":
+            self.outcomes[f"refused_{reason}"] += 1
+            return None
+        corr = r - guess
+        if np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(wrap_angle(corr[2])) > cfg.max_correction_angle:
+            self.outcomes["refused_correction"] += 1
+            return None
+        if b != a:
+            z, cz = compose_with_covariance(delta, cov, *invert(r, cov_r))
+            z[2] = wrap_angle(z[2])
+            if not self._edge(a, b, z, cz):
+                self.outcomes["refused_inconsistent"] += 1
+                return None
+        return b, r, cov_r
+
+    def _edge(self, a: int, b: int, z, cov) -> bool:
+        """Add the factor a -> b, or fuse it into the one already between the pair (replaced in
+        iSAM2); False when the two disagree beyond ``fuse_chi2`` or the update failed (rolled back)."""
+        i, j = (a, b) if a < b else (b, a)
+        if a > b:
+            z, cov = invert(z, cov)
+        old = self._pairs.get((i, j))
+        if old is not None:
+            z, cov, chi2 = fuse(old[1], old[2], z, cov)
+            if chi2 > self.config.fuse_chi2:
+                return False
+            self.graph.remove_factor(old[0])
+        fid = self.graph.add_between(i, j, z, cov, "odometry")
+        try:
+            self.graph.update()
+        except GraphUpdateError:   # rolled back: the old factor is active again
+            return False
+        self._pairs[(i, j)] = (fid, z, cov)
+        self.outcomes["fused" if old is not None else "edges"] += 1
+        return True
+
+    def _chain_node(self, item: "KeyframeInput") -> int:
+        """New node n after node n-1 = keyframe k-1: OnlineBackend's wheel + ICP factors as today."""
+        node = self._node(item.keyframe)
+        self.online.add(dataclasses.replace(item, keyframe=node), search_loops=False, cloud=self._query)
+        return self._placed_node(item.keyframe, node)
+
+    def _edge_node(self, kf: Keyframe, a: int, delta, cov, guess) -> int:
+        """New node n on one odometry factor from node a (the robot was attached to a)."""
+        node, graph = self._node(kf), self.graph
+        graph.add_pose(node.key, guess)
+        fid = graph.add_between(a, node.key, delta, cov, "odometry")
+        try:
+            graph.update()
+            self._pairs[(a, node.key)] = (fid, delta, cov)
+        except GraphUpdateError:   # rolled back: enter on the weak bridge factor (counted as bridged)
+            graph.add_pose(node.key, guess)
+            graph.add_between(a, node.key, np.nan_to_num(delta), np.diag(np.square(graph.config.bridge_sigmas)), "wheel")
+            graph.update()
+            self.online.bridged += 1
+        self.loops.add_keyframe(node, cloud=self._query)
+        return self._placed_node(kf, node)
+
+    def _node(self, kf: Keyframe) -> Keyframe:
+        """The loop closer's record of a new node (its points are read through ``keyframe_xy``)."""
+        node = Keyframe(self.nodes, kf.t, kf.odom, None, kf.travelled)
+        node.xy = None   # type: ignore[assignment]
+        return node
+
+    def _placed_node(self, kf: Keyframe, node: Keyframe) -> int:
+        self.node_keyframe.append(kf.key)
+        self._place(node.key, np.zeros(3), np.zeros((3, 3)))
+        self.outcomes["node"] += 1
+        return node.key
+
+    def _place(self, node: int, offset: np.ndarray, cov: np.ndarray) -> None:
+        self._kf_node.append(node)
+        self._kf_offset.extend(float(v) for v in offset)
+        self._offset_cov = np.asarray(cov, dtype=np.float64)
+
+    def xy(self, key: int) -> np.ndarray:
+        """Planar points (N, 2) of keyframe ``key``: in memory while in the window, else ``keyframe_xy``."""
+        kf = next((k for k in self._window if k.key == key), None)
+        if kf is not None and kf.xy is not None:
+            return kf.xy
+        if self.keyframe_xy is None:
+            raise KeyError(f"keyframe {key} has no points in memory and the reduced graph no store")
+        return self.keyframe_xy(key)
+
+    def _local_cloud(self) -> np.ndarray:
+        """The newest keyframe and its predecessors (wheel odometry) in its frame (voxel-thinned)."""
+        kfs = list(self._window)
+        return join_clouds(kfs[-1].odom, np.array([k.odom for k in kfs]), [self.xy(k.key) for k in kfs],
+                           self.loops.config.voxel_size)
+
+    def node_xy(self, node: int) -> np.ndarray:
+        """Planar points of node ``node`` (the loop closer's ``stored_xy``)."""
+        return self.xy(self.node_keyframe[node])
