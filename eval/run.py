@@ -189,6 +189,9 @@ def write_outputs(pipe: SlamPipeline, smap: SlamMap, ctx: RunContext, out: Path)
         written += ["graph.g2o", "map.pgm", "map.yaml", "map.png"]
     metrics = _metrics(pipe, ctx, kf_t, kf)
     metrics["graph_update_failures"] = _graph_failures(pipe, mismatch)
+    reduced = pipe.backend.reduced
+    metrics["graph"] = {"nodes": len(pipe.backend.graph.keys), "factors": len(pipe.backend.graph.factors()),
+                        "reduced_graph": dict(reduced.outcomes) if reduced is not None else None}
     metrics["map_redrawn_keyframes"] = smap.redrawn
     metrics["map_draws"] = smap.draws
     if len(ctx.gt_t) and len(kf):

@@ -1,0 +1,211 @@
+"""Reduced pose graph (backend/reduced_graph.py): node reuse on a synthetic room driven round a
+circle three times, edge fusion and inversion algebra, and the pipeline end to end."""
+
+from __future__ import annotations
+
+import dataclasses
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mmwave_slam.backend.config import BackendConfig, ReducedGraphConfig, load_backend_config
+from mmwave_slam.backend.keyframes import Keyframe
+from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
+from mmwave_slam.backend.pipeline import GraphBackend, KeyframeInput
+from mmwave_slam.backend.reduced_graph import fuse, invert
+from mmwave_slam.frontend.icp import compose
+from mmwave_slam.frontend.scan import MergedScan
+
+LAP = 63          # keyframes per lap: a 2 m circle at 0.2 m spacing
+
+
+def _room(rng: np.random.Generator) -> np.ndarray:
+    """Wall points (M, 2) of a 12 x 9 m room with three boxes (no symmetry), every 5 cm."""
+    segs = [((-6, -4.5), (6, -4.5)), ((6, -4.5), (6, 4.5)), ((6, 4.5), (-6, 4.5)), ((-6, 4.5), (-6, -4.5)),
+            ((-1, -1), (0.5, -1)), ((0.5, -1), (0.5, 0.2)), ((2, 1.5), (2.8, 2.6)), ((-4, 2), (-3.2, 2))]
+    pts = []
+    for (x0, y0), (x1, y1) in segs:
+        n = int(np.hypot(x1 - x0, y1 - y0) / 0.05) + 1
+        a = np.linspace(0, 1, n)[:, None]
+        pts.append(np.array([x0, y0]) * (1 - a) + np.array([x1, y1]) * a)
+    return np.concatenate(pts) + rng.normal(0, 0.005, (sum(len(p) for p in pts), 2))
+
+
+def _scan(world: np.ndarray, pose: np.ndarray, t: float, rng) -> MergedScan:
+    local = relative_pose(pose, np.column_stack([world, np.zeros(len(world))]))[:, :2]
+    keep = np.hypot(local[:, 0], local[:, 1]) < 6.0
+    keep &= rng.random(len(local)) < 0.25                     # a sparse, radar-like sample
+    xy = local[keep] + rng.normal(0, 0.01, (keep.sum(), 2))
+    n = len(xy)
+    return MergedScan(t, np.column_stack([xy, np.zeros(n)]), np.zeros((n, 3)), np.zeros(n, dtype=int),
+                      np.full(n, np.nan), np.full(n, np.nan))
+
+
+def _laps(laps: int, seed: int = 4) -> tuple[list[KeyframeInput], np.ndarray]:
+    """Keyframes round a 2 m circle (centre (1.5, -1)) with noisy wheel increments; true poses."""
+    rng = np.random.default_rng(seed)
+    world = _room(rng)
+    ang = np.arange(laps * LAP + 1) * (2 * np.pi / LAP)
+    truth = np.column_stack([1.5 + 2 * np.sin(ang), -1 - 2 * np.cos(ang), wrap_angle(ang)])
+    sigma = np.array([0.005, 0.005, 0.002])
+    items, odom, travelled = [], truth[0].copy(), 0.0
+    for k, pose in enumerate(truth):
+        if k == 0:
+            items.append(KeyframeInput(Keyframe(0, 0.0, odom.copy(), _scan(world, pose, 0.0, rng))))
+            continue
+        delta = relative_pose(truth[k - 1], pose) + rng.normal(0, sigma)
+        odom, travelled = compose(odom, delta), travelled + float(np.hypot(*delta[:2]))
+        kf = Keyframe(k, 0.5 * k, odom.copy(), _scan(world, pose, 0.5 * k, rng), travelled)
+        items.append(KeyframeInput(kf, delta, np.diag(np.square(sigma * 2))))
+    return items, truth
+
+
+def _backend(reduced: bool) -> GraphBackend:
+    cfg = load_backend_config()
+    cfg = cfg.model_copy(update={"reduced_graph": cfg.reduced_graph.model_copy(update={"enabled": reduced})})
+    return GraphBackend(cfg)
+
+
+def _drive(backend: GraphBackend, items) -> list[tuple[int, int]]:
+    """Feed every keyframe; (graph nodes, active factors) after each lap."""
+    backend.set_scan_source(lambda key: items[key].keyframe.xy)
+    out = []
+    for item in items:
+        backend.update(item, SimpleNamespace(index=item.keyframe.key, t=item.keyframe.t))
+        if item.keyframe.key % LAP == 0 and item.keyframe.key:
+            out.append((len(backend.graph.keys), len(backend.graph.factors())))
+    return out
+
+
+@pytest.fixture(scope="module")
+def three_laps():
+    items, truth = _laps(3)
+    backend = _backend(True)
+    return backend, _drive(backend, items), truth
+
+
+def test_nodes_stop_growing_after_the_first_lap(three_laps):
+    backend, per_lap, _ = three_laps
+    (n1, f1), (n2, f2), (n3, f3) = per_lap
+    assert LAP - 5 <= n1 <= LAP + 1                     # lap 1 is new ground: one node per keyframe
+    assert n3 - n1 <= 0.15 * n1, per_lap                # laps 2 and 3 reuse them (a few new nodes allowed)
+    # lap 2 adds one fused-odometry edge per node pair (next to lap 1's wheel factor); lap 3 only fuses
+    assert f2 - f1 <= 1.1 * n1 and f3 - f2 <= 0.05 * f2, per_lap
+    red = backend.reduced
+    assert red.outcomes["attached"] >= 1.6 * LAP        # most of laps 2-3 attached
+    assert red.outcomes["fused"] > 0.5 * LAP            # the same node pairs met again: edges fused
+    assert red.outcomes["node"] + red.outcomes["attached"] == 3 * LAP + 1
+
+
+def test_attached_keyframes_have_true_poses(three_laps):
+    backend, _, truth = three_laps
+    poses = backend.poses()
+    assert sorted(poses) == list(range(len(truth)))     # a pose for every keyframe, node or attached
+    est = np.array([poses[k] for k in range(len(truth))])
+    err = np.hypot(*(est[:, :2] - truth[:, :2]).T)      # gauge: keyframe 0 at its true pose
+    red = backend.reduced
+    attached = [k for k in range(len(truth)) if red.node_keyframe[red.place_of(k)[0]] != k]
+    assert len(attached) >= 1.6 * LAP
+    later = err[LAP:]
+    assert np.sqrt(np.mean(later ** 2)) < 0.05 and later.max() < 0.12, (np.sqrt(np.mean(later ** 2)), later.max())
+    for k in attached[::20]:                            # an attached keyframe's pose follows its node's estimate
+        node, offset = red.place_of(k)
+        np.testing.assert_allclose(poses[k], compose(backend.graph.pose(node), offset), atol=1e-9)
+        assert np.hypot(*offset[:2]) <= backend.config.reduced_graph.merge_distance + 0.1
+
+
+def test_without_the_reduced_graph_every_keyframe_is_a_node():
+    items, _ = _laps(2, seed=5)
+    per_lap = _drive(_backend(False), items)
+    assert [n for n, _ in per_lap] == [LAP + 1, 2 * LAP + 1]
+
+
+def test_fuse_and_invert():
+    z, c = np.array([0.5, -0.2, 0.3]), np.diag([0.01, 0.04, 0.001])
+    zf, cf, chi2 = fuse(z, c, z, c)
+    np.testing.assert_allclose(zf, z, atol=1e-12)
+    np.testing.assert_allclose(cf, c / 2, atol=1e-12)
+    assert chi2 == pytest.approx(0.0, abs=1e-12)
+    z2 = z + np.array([0.02, 0.0, 0.0])                 # information-weighted: 4x the variance, 1/5 of the pull
+    zf, _, chi2 = fuse(z, c, z2, c * 4)
+    np.testing.assert_allclose(zf, z + np.array([0.004, 0.0, 0.0]), atol=2e-4)
+    assert chi2 == pytest.approx(0.02 ** 2 / (5 * 0.01), rel=0.05)
+    zi, ci = invert(*invert(z, c))
+    np.testing.assert_allclose(zi, z, atol=1e-12)
+    np.testing.assert_allclose(ci, c, atol=1e-12)
+    rng = np.random.default_rng(0)                      # Monte Carlo check of the inverse's covariance
+    samples = z + rng.multivariate_normal(np.zeros(3), c * 0.01, 20000)
+    inv = np.array([invert(s, c)[0] for s in samples])
+    np.testing.assert_allclose(np.cov(inv.T), invert(z, c * 0.01)[1], rtol=0.05, atol=2e-6)
+
+
+def test_merge_range_must_be_below_keyframe_spacing():
+    with pytest.raises(ValueError, match="merge_distance"):
+        BackendConfig(reduced_graph=ReducedGraphConfig(enabled=True, merge_distance=0.25))
+
+
+def _room_bag(tmp_path):
+    """70 s in lab_room, a 12 m rectangle driven three times (bag path)."""
+    from mmwave_slam.configs.robot import load_robot
+    from mmwave_slam.io.bags import write_bag
+    from mmwave_slam.sim.simulator import simulate
+    from mmwave_slam.sim.world import load_world
+
+    robot, world = load_robot("thesis_3radar"), load_world("lab_room")
+    lap = [[5.5, 1.2], [5.5, 3.0], [1.2, 3.0], [1.2, 1.2]]
+    world = dataclasses.replace(world, routes={"default": np.array([[1.2, 1.2]] + lap * 3, dtype=float)})
+    sim = simulate(world, robot, 70.0, seed=2)
+    bag = tmp_path / "room70.mcap"
+    write_bag(bag, sim.events, robot, {"world": "lab_room", "seed": 2, "duration_s": 70.0})
+    return bag
+
+
+def _configs():
+    from mmwave_slam.eval.slam_config import load_slam_config
+
+    base = load_slam_config()
+    reduced = dataclasses.replace(base, backend=base.backend.model_copy(update={
+        "reduced_graph": base.backend.reduced_graph.model_copy(update={"enabled": True})}))
+    lag0 = dataclasses.replace(reduced, pipeline=reduced.pipeline.model_copy(update={"keyframe_lag": 0}))
+    return {"full": base, "reduced": reduced, "lag0": lag0}
+
+
+def _rows(path) -> list[str]:
+    return [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
+
+
+def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path):
+    """With the reduced graph the room run writes every output of the contract: a pose per keyframe
+    and per scan, graph.g2o with the nodes only; accurate (the full graph measured 0.030 m)."""
+    from mmwave_slam.eval.run import run_log
+
+    red = run_log(_room_bag(tmp_path), tmp_path / "reduced", config=_configs()["reduced"], progress=False)
+    assert red["keyframes"] > 120
+    assert red["graph"]["nodes"] < 0.8 * red["keyframes"]                  # measured 89 of 134
+    assert red["graph"]["reduced_graph"]["attached"] == red["keyframes"] - red["graph"]["nodes"]
+    out = tmp_path / "reduced"
+    assert len(_rows(out / "trajectory.tum")) == red["keyframes"]
+    assert len(_rows(out / "trajectory_scans.tum")) == red["merged_frames"]
+    assert sum(ln.startswith("VERTEX_SE2") for ln in _rows(out / "graph.g2o")) == red["graph"]["nodes"]
+    assert red["accuracy"]["slam_keyframes"]["ate_rmse_m"] < 0.045          # measured 0.029 m
+    assert red["map"]["f1"] > 0.37                                          # measured 0.396 (full graph 0.40)
+
+
+@pytest.mark.slow
+def test_reduced_graph_keeps_full_graph_accuracy_and_worker_bytes(tmp_path):
+    """The room run with the full graph, the reduced graph (lag 1) and the reduced graph at lag 0:
+    accuracy kept, and the worker writes the same bytes as the synchronous run."""
+    from mmwave_slam.eval.run import run_log
+
+    bag = _room_bag(tmp_path)
+    m = {name: run_log(bag, tmp_path / name, config=cfg, progress=False) for name, cfg in _configs().items()}
+    full, red = m["full"], m["reduced"]
+    assert red["keyframes"] == full["keyframes"] and full["graph"]["nodes"] == full["keyframes"]
+    assert full["graph"]["reduced_graph"] is None
+    assert len(_rows(tmp_path / "reduced" / "trajectory_scans.tum")) == len(_rows(tmp_path / "full" / "trajectory_scans.tum"))
+    ate = {k: v["accuracy"]["slam_keyframes"]["ate_rmse_m"] for k, v in m.items()}
+    assert ate["reduced"] < max(1.3 * ate["full"], ate["full"] + 0.01), ate
+    assert red["map"]["f1"] > full["map"]["f1"] - 0.03
+    for name in ("trajectory.tum", "graph.g2o", "trajectory_scans.tum", "map.pgm"):
+        assert (tmp_path / "reduced" / name).read_bytes() == (tmp_path / "lag0" / name).read_bytes(), name
