@@ -151,8 +151,11 @@ class ReducedGraphConfig(Strict):
     falls on a place an existing node covers is attached to that node instead of becoming one."""
 
     enabled: bool = Field(False, description="attach keyframes to existing nodes (the graph grows with the area)")
-    merge_distance: float = Field(0.15, gt=0, description="m; a node this close to the predicted pose may take it")
-    merge_angle: float = Field(0.15, gt=0, description="rad; and its yaw this close")
+    merge_distance: float = Field(0.3, gt=0, description="m; a node this close to the predicted pose may take it")
+    merge_angle: float = Field(0.3, gt=0, description="rad; and its yaw this close")
+    recent_travel: float = Field(1.0, ge=0, description="m of travel back along which nodes are recent")
+    recent_merge_distance: float = Field(0.1, gt=0, description="m; a recent node must be this close")
+    recent_merge_angle: float = Field(0.1, gt=0, description="rad; and its yaw this close")
     max_correction: float = Field(0.1, gt=0, description="m the registration may move the keyframe from the prediction")
     max_correction_angle: float = Field(0.05, gt=0, description="rad the registration may turn it")
     fuse_chi2: float = Field(16.27, gt=0, description="chi2 (3 dof) between a new edge and the one it is fused with")
@@ -171,9 +174,10 @@ class BackendConfig(Strict):
         """A keyframe admitted for its distance or turn must not fall within merge range of the node
         just behind it, or exploring would never add nodes."""
         rg, kf = self.reduced_graph, self.keyframes
-        if rg.enabled and (rg.merge_distance >= kf.min_distance or rg.merge_angle >= kf.min_rotation):
-            raise ValueError(f"reduced_graph.merge_distance/merge_angle ({rg.merge_distance} m, {rg.merge_angle} rad) "
-                             f"must be below keyframes.min_distance/min_rotation ({kf.min_distance} m, {kf.min_rotation} rad)")
+        if rg.enabled and (rg.recent_merge_distance >= kf.min_distance or rg.recent_merge_angle >= kf.min_rotation):
+            raise ValueError(f"reduced_graph.recent_merge_distance/recent_merge_angle ({rg.recent_merge_distance} m, "
+                             f"{rg.recent_merge_angle} rad) must be below keyframes.min_distance/min_rotation "
+                             f"({kf.min_distance} m, {kf.min_rotation} rad)")
         return self
 
 

@@ -10,7 +10,9 @@ removed from iSAM2 through ``removeFactorIndices``), so the factor count stays b
 
 Keyframe k, with the odometry step s from keyframe k-1 (which sits at node a with offset d):
 D = d (+) s (pose of k in a's frame, first-order covariance), predicted = pose(a) (+) D. The node b
-nearest to ``predicted`` within ``merge_distance`` / ``merge_angle`` is the candidate; k attaches to b
+nearest to ``predicted`` within ``merge_distance`` / ``merge_angle`` (a *recent* node, created within
+``recent_travel`` m of travel, only within ``recent_merge_distance`` / ``recent_merge_angle``, below the
+keyframe spacing: driving on adds nodes, standing still does not) is the candidate; k attaches to b
 when its local cloud (k and its ``submap_keyframes`` predecessors, on wheel odometry) registers on
 b's submap (:meth:`LoopCloser.register_to`: fitness, RMSE, uniqueness), the registration moves it
 less than ``max_correction`` / ``max_correction_angle`` from the prediction, and (b != a) the factor
@@ -86,6 +88,7 @@ class ReducedGraph:
         self.online, self.config = online, config
         self.graph, self.loops = online.graph, online.loops
         self.node_keyframe = array("q")      # node id -> keyframe key
+        self._node_travelled = array("d")    # node id -> its keyframe's wheel path length (m)
         self._kf_node = array("q")           # keyframe key -> node id
         self._kf_offset = array("d")         # keyframe key -> offset (x, y, yaw) in the node's frame
         self._offset_cov = np.zeros((3, 3))  # covariance of the newest keyframe's offset
@@ -115,7 +118,7 @@ class ReducedGraph:
         delta[2] = wrap_angle(delta[2])
         pose_a = self.graph.pose(a)
         predicted = compose(pose_a, delta)
-        attached = self._attach(a, delta, cov, predicted)
+        attached = self._attach(a, delta, cov, predicted, kf.travelled)
         if attached is not None:
             node, offset, offset_cov = attached
             self._place(node, offset, offset_cov)
@@ -172,12 +175,15 @@ class ReducedGraph:
             return icp.delta, icp.covariance
         return item.wheel_delta, item.wheel_covariance
 
-    def _attach(self, a: int, delta, cov, predicted) -> tuple[int, np.ndarray, np.ndarray] | None:
+    def _attach(self, a: int, delta, cov, predicted, travelled: float) -> tuple[int, np.ndarray, np.ndarray] | None:
         """The node, offset and offset covariance the keyframe attaches to, or None (reason counted)."""
         cfg = self.config
         poses = self.graph.poses()
         dist = np.hypot(poses[:, 0] - predicted[0], poses[:, 1] - predicted[1])
-        near = (dist <= cfg.merge_distance) & (np.abs(wrap_angle(poses[:, 2] - predicted[2])) <= cfg.merge_angle)
+        turn = np.abs(wrap_angle(poses[:, 2] - predicted[2]))
+        recent = np.frombuffer(self._node_travelled, dtype=np.float64) > travelled - cfg.recent_travel
+        near = np.where(recent, (dist <= cfg.recent_merge_distance) & (turn <= cfg.recent_merge_angle),
+                        (dist <= cfg.merge_distance) & (turn <= cfg.merge_angle))
         if not near.any():
             self.outcomes["no_node_near"] += 1
             return None
@@ -250,6 +256,7 @@ class ReducedGraph:
 
     def _placed_node(self, kf: Keyframe, node: Keyframe) -> int:
         self.node_keyframe.append(kf.key)
+        self._node_travelled.append(kf.travelled)
         self._place(node.key, np.zeros(3), np.zeros((3, 3)))
         self.outcomes["node"] += 1
         return node.key

@@ -166,10 +166,16 @@ backend:
     # and whose local cloud registers on that node's submap (loop_closure verification) is attached to
     # the node; the odometry since the last node becomes (or is fused into) a node-to-node factor.
     enabled: false
-    # Below keyframes.min_distance / min_rotation (0.2 m, 0.2 rad), so driving on new ground adds nodes
-    # while a revisit (nodes every 0.2 m along the route: nearest within 0.1 m along it) attaches.
-    merge_distance: 0.15
-    merge_angle: 0.15
+    # A node on the route (one every 0.2 m) is within 0.1 m along it of a revisiting keyframe; 0.3 m /
+    # 0.3 rad more take the lateral and heading spread of a repeated drive (engineering choice).
+    merge_distance: 0.3
+    merge_angle: 0.3
+    # Nodes created within recent_travel m of the robot's path are the ones it just left: they take a
+    # keyframe only within half the keyframe spacing (keyframes.min_distance / min_rotation 0.2 m,
+    # 0.2 rad), so driving on new ground adds nodes while standing still or creeping does not.
+    recent_travel: 1.0
+    recent_merge_distance: 0.1
+    recent_merge_angle: 0.1
     # Attach only where the graph already agrees with the scans (engineering choice, ~2 sigma of a
     # registration): a larger correction is a loop still to close, so the keyframe becomes a node.
     max_correction: 0.1

@@ -141,8 +141,8 @@ def test_fuse_and_invert():
 
 
 def test_merge_range_must_be_below_keyframe_spacing():
-    with pytest.raises(ValueError, match="merge_distance"):
-        BackendConfig(reduced_graph=ReducedGraphConfig(enabled=True, merge_distance=0.25))
+    with pytest.raises(ValueError, match="recent_merge_distance"):
+        BackendConfig(reduced_graph=ReducedGraphConfig(enabled=True, recent_merge_distance=0.25))
 
 
 def _room_bag(tmp_path):
