@@ -20,8 +20,9 @@ from collections import Counter
 import numpy as np
 
 from mmwave_slam.backend.calibration import WheelCalibration
-from mmwave_slam.backend.candidates import Candidate, FrameRecord, PoseOdometry, PoseOdometryConfig, laser_to_scan
+from mmwave_slam.backend.candidates import Candidate, FrameRecord, FrameTable, PoseOdometry, PoseOdometryConfig, laser_to_scan
 from mmwave_slam.backend.config import KinematicsConfig
+from mmwave_slam.backend.doppler_scale import DopplerSpeed
 from mmwave_slam.backend.kinematics import WheelOdometry
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import FrontendConfig
@@ -55,8 +56,10 @@ class FrontendChain:
         self.calibration = WheelCalibration(kinematics.calibration)
         self.lasers = {s.name: (s.mount.matrix(), s.range_window) for s in robot.lasers}
         self.resolutions = radar_resolutions(robot, config.doppler) if robot.radars else np.zeros(0)
+        sigma = kinematics.calibration.doppler_elevation_sigma
+        self.doppler_speed = DopplerSpeed(robot, sigma) if robot.radars and sigma > 0 else None
         self.candidates: list[Candidate] = []
-        self.frames: list[FrameRecord] = []
+        self.frames = FrameTable(FRONTEND_STAGES)
         self.counts: Counter = Counter()      # events used, Doppler outcomes, upsampler totals
         self.drops: Counter = Counter()       # events / frames / candidates not used, by reason
         self._merge_ms = 0.0
@@ -99,7 +102,7 @@ class FrontendChain:
         out = self._frames(self.merger.flush() if self.merger is not None else [])
         last = self.accumulator.flush()
         if last is not None:
-            out += self._candidate(last, self.frames[-1] if self.frames else None)
+            out += self._candidate(last, len(self.frames) - 1 if len(self.frames) else None)
         return out
 
     def dropped(self) -> dict[str, int]:
@@ -134,11 +137,10 @@ class FrontendChain:
                 odom = self.odometry.pose(scan.t)
             except ValueError:
                 odom = None
-            rec = FrameRecord(scan.t, odom, len(self.candidates), lat)
-            self.frames.append(rec)
+            row = self.frames.append(FrameRecord(scan.t, odom, len(self.candidates), lat))
             closed = self.accumulator.add(scan)
             if closed is not None:
-                out += self._candidate(closed, rec)
+                out += self._candidate(closed, row)
         return out
 
     def _doppler(self, scan: MergedScan) -> MergedScan:
@@ -149,22 +151,28 @@ class FrontendChain:
         if not fit.ok:
             return scan
         self.counts["doppler_moving_points"] += int(fit.moving.sum())
-        self._calibrate_with_doppler(scan.t, fit.params, fit.covariance)
+        self._calibrate_with_doppler(scan, fit)
         return flag_moving(scan, fit)
 
-    def _calibrate_with_doppler(self, t: float, params: np.ndarray, cov: np.ndarray) -> None:
-        """Feed the Doppler (v, w) of the merge period ending at ``t`` and the raw wheel (v, w) over
-        the same period to the wheel calibration."""
-        period = self.config.merge.period
+    def _calibrate_with_doppler(self, scan: MergedScan, fit) -> None:
+        """Feed the Doppler (v, w) of the merge period ending at ``scan.t`` and the raw wheel (v, w) over
+        the same period to the wheel calibration; the Doppler speed is the elevation-corrected one
+        (backend/doppler_scale.py) when the calibration will use it as a forward-speed sample."""
+        period, cal = self.config.merge.period, self.calibration.config
         try:
-            inc, inc_cov = self.odometry.increment_with_covariance(t - period, t)
+            inc, inc_cov = self.odometry.increment_with_covariance(scan.t - period, scan.t)
         except ValueError:
             return
         wheel = np.array([np.hypot(inc[0], inc[1]) * np.sign(inc[0]), inc[2]]) / period
         wheel_cov = inc_cov[np.ix_([0, 2], [0, 2])] / period ** 2
-        self.calibration.update_velocity(wheel, wheel_cov, params[:2], cov[:2, :2], t)
+        params = fit.params
+        if (self.doppler_speed is not None and cal.enabled and cal.doppler_translation
+                and abs(wheel[0]) >= cal.min_speed):
+            speed = self.doppler_speed.speed(scan, fit)
+            params = params if speed is None else speed
+        self.calibration.update_velocity(wheel, wheel_cov, params[:2], fit.covariance[:2, :2], scan.t)
 
-    def _candidate(self, scan: MergedScan, frame: FrameRecord | None) -> list[Candidate]:
+    def _candidate(self, scan: MergedScan, frame: int | None) -> list[Candidate]:
         try:
             odom = self.odometry.pose(scan.t)
             prev = self.candidates[-1] if self.candidates else None
@@ -178,7 +186,7 @@ class FrontendChain:
         step = self.icp.register(scan, delta, cov)
         self.calibration.update(raw, raw_cov, step, scan.t)
         if frame is not None:
-            frame.latency["icp"] += (time.perf_counter() - start) * 1e3
+            self.frames.add_ms(frame, "icp", (time.perf_counter() - start) * 1e3)
         if step is not None:
             self.counts[f"icp_{'accepted' if step.ok else step.reason}"] += 1
         cand = Candidate(len(self.candidates), scan.t, odom, scan,

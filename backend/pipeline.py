@@ -26,7 +26,7 @@ from typing import Callable
 import numpy as np
 from pydantic import Field
 
-from mmwave_slam.backend.candidates import Candidate, PoseOdometryConfig, chain_steps
+from mmwave_slam.backend.candidates import Candidate, FrameTable, PoseOdometryConfig, chain_steps
 from mmwave_slam.backend.config import BackendConfig
 from mmwave_slam.backend.frontend_chain import FRONTEND_STAGES, FrontendChain
 from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph, as_array
@@ -51,7 +51,7 @@ class PipelineConfig(Strict):
     redraw_every: int = Field(10, ge=1, description="keyframes between two on_poses_changed without a loop")
     batch_at_end: bool = Field(True, description="batch LM over the final graph when the data ends")
     seed: int = Field(0, description="seed of the run's numpy Generator (Doppler RANSAC, upsampler noise)")
-    keyframe_lag: int = Field(1, ge=0, description="keyframes whose graph update + loop search may still "
+    keyframe_lag: int = Field(3, ge=0, description="keyframes whose graph update + loop search may still "
                               "run on the worker thread when a new one is added (0: on the frame path)")
     # 64 decoded scans: a loop submap needs 2 x submap_keyframes + 1 = 13; measured: no CPU change (docs/performance.md)
     scan_cache: int = Field(64, ge=1, description="candidate scans kept decoded in RAM; the others are on disk")
@@ -70,7 +70,10 @@ class PipelineSettings:
 class KeyframeUpdate:
     """One keyframe entering the graph: key, the candidate it came from, time (s), its pose in
     ``map`` right after the update, the composed ICP step (None for the first), the loop
-    candidates of its search and the wall time (ms) of the graph update and the loop search."""
+    candidates of its search, the wall time (ms) of the graph update and the loop search, and the
+    number of iSAM2 updates the graph had made when this keyframe's work ended (``graph_updates``:
+    exact at any lag, unlike reading ``graph.update_seconds`` from a listener) and its pose count
+    (``graph_nodes``: the keyframes so far, fewer with the reduced graph)."""
 
     key: int
     candidate: int
@@ -81,6 +84,8 @@ class KeyframeUpdate:
     loops: list[LoopRecord]
     graph_ms: float
     loop_ms: float
+    graph_updates: int = 0
+    graph_nodes: int = 0
 
 
 @dataclass(eq=False)
@@ -205,7 +210,8 @@ class GraphBackend:
         end = time.perf_counter()
         self.keyframe_candidates.append(cand.index)
         return KeyframeUpdate(kf.key, cand.index, cand.t, self.latest(), kf, icp, loops,
-                              (mid - start) * 1e3, (end - mid) * 1e3)
+                              (mid - start) * 1e3, (end - mid) * 1e3, len(self.graph.update_seconds),
+                              len(self.graph.keys))
 
     def poses(self, values=None) -> dict[int, np.ndarray]:
         """Every keyframe's pose (key -> (x, y, yaw)): the current iSAM2 estimate, or from the graph
@@ -259,6 +265,7 @@ class SlamPipeline:
         self.final_poses: dict[int, np.ndarray] | None = None
         self._worker: ThreadPoolExecutor | None = None
         self._pending: deque[tuple[Future, Candidate]] = deque()   # on the worker, oldest first
+        self._worker_since_redraw = 0   # the worker's copy of _since_redraw (it alone touches it)
         self.store = ScanStore(cache=config.pipeline.scan_cache)
         self._keyframe_candidate: dict[int, int] = {}               # keyframe key -> candidate index
         self.backend.set_scan_source(lambda key: planar_xy(self.keyframe_scan(key)))
@@ -324,7 +331,7 @@ class SlamPipeline:
     def replay(self, candidates: list[Candidate], frames: list) -> list[KeyframeUpdate]:
         """Feed candidates computed by an earlier run (``reoptimize``) instead of events; ``frames``
         (FrameRecord list) replace the frame records (frontend latencies kept, graph/loop re-measured)."""
-        self.frontend.frames = list(frames)
+        self.frontend.frames = FrameTable.of(frames, FRONTEND_STAGES)
         self.frontend.candidates = list(candidates)
         return self._candidates(list(candidates)) + self._join()
 
@@ -356,7 +363,7 @@ class SlamPipeline:
 
     def latency(self) -> dict[str, dict[str, float]]:
         """Per-stage wall time per merged frame (ms): p50, p95, p99, max, mean; plus "total"."""
-        rows = {s: np.array([f.latency.get(s, 0.0) for f in self.frontend.frames]) for s in STAGES}
+        rows = {s: self.frontend.frames.latency_ms(s) for s in STAGES}
         if rows[STAGES[0]].size:
             rows["total"] = sum(rows[s] for s in STAGES)
         out = {}
@@ -425,19 +432,28 @@ class SlamPipeline:
 
     def _work(self, item: KeyframeInput, cand: Candidate, snapshot: bool):
         """Worker thread: the keyframe's update and, when later keyframes may already be running at
-        its join (lag > 1), the poses right after it (what the synchronous run would notify)."""
+        its join (lag > 1) and its delivery will notify ``on_poses_changed`` (:meth:`_redraw_due`,
+        counted here in the same keyframe order as on delivery), the poses right after it (what the
+        synchronous run would notify). None otherwise: a snapshot costs a full iSAM2 estimate."""
         upd = self.backend.update(item, cand)
-        return upd, (self.backend.poses() if snapshot else None)
+        due = self._redraw_due(upd, self._worker_since_redraw + 1)
+        self._worker_since_redraw = 0 if due else self._worker_since_redraw + 1
+        return upd, (self.backend.poses() if snapshot and due else None)
 
-    def _frame_of(self, cand: Candidate):
-        return next((f for f in reversed(self.frontend.frames) if f.candidate == cand.index), None)
+    def _redraw_due(self, upd: KeyframeUpdate, since: int) -> bool:
+        """Whether delivering ``upd`` notifies the pose listeners (a loop accepted, or ``since``
+        keyframes delivered since the last notification reached ``redraw_every``)."""
+        return any(r.accepted for r in upd.loops) or since >= self.config.pipeline.redraw_every
 
-    @staticmethod
-    def _book(frame, ms: dict[str, float]) -> None:
-        """Add wall time (ms) spent on the frame path to the frame's per-stage latency."""
+    def _frame_of(self, cand: Candidate) -> int | None:
+        """Row (in ``frontend.frames``) of the last frame of ``cand``, or None."""
+        return self.frontend.frames.last_of(cand.index)
+
+    def _book(self, frame: int | None, ms: dict[str, float]) -> None:
+        """Add wall time (ms) spent on the frame path to the per-stage latency of frame row ``frame``."""
         if frame is not None:
             for stage, v in ms.items():
-                frame.latency[stage] = frame.latency.get(stage, 0.0) + v
+                self.frontend.frames.add_ms(frame, stage, v)
 
     def _apply(self, upd: KeyframeUpdate, poses: dict[int, np.ndarray] | None = None) -> list[KeyframeUpdate]:
         """Record a finished keyframe update and notify the listeners (``poses``: the graph's poses
@@ -451,7 +467,7 @@ class SlamPipeline:
                 self._error("listener", f"keyframe {upd.key}", exc)
         self._release(upd.key, upd.keyframe)
         self._since_redraw += 1
-        if any(r.accepted for r in upd.loops) or self._since_redraw >= self.config.pipeline.redraw_every:
+        if self._redraw_due(upd, self._since_redraw):
             self._notify_poses(self.backend.poses() if poses is None else poses)
         return [upd]
 

@@ -61,6 +61,7 @@ class RunContext:
     log_warnings: list = field(default_factory=list)
     reused_frontend: bool = False
     cpu_s: float | None = None      # process CPU time of the processing loop (s), None when not measured
+    read_cpu_s: float | None = None  # of it: the main thread decoding the log (s)
 
 
 def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot | None = None,
@@ -90,13 +91,15 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
     if viz is not None:
         viz.attach(pipe, smap)
     scan_sensor = _scan_sensor(log)
-    gt, scan_t, n, t_end = [], [], 0, log.start_s
-    stop = log.start_s + max_duration if max_duration is not None else np.inf
-    events = log.event_list
+    gt, scan_t, n, t0, t_end, cut = [], [], 0, None, 0.0, False
     start, cpu_start = time.perf_counter(), time.process_time()
-    bar = _bar(len(events), progress)
+    bar = _bar(log.total if log.in_memory is None else len(log.in_memory), progress)
+    events = _TimedIterator(log.events())   # streamed: a bag's events are decoded as they are consumed
     for event in events:
-        if event.t > stop:
+        if t0 is None:
+            t0 = event.t
+        if max_duration is not None and event.t > t0 + max_duration:
+            cut = True
             break
         n += 1
         t_end = event.t
@@ -113,16 +116,17 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
     if bar is not None:
         bar.close()
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
-    frames_t = np.array([f.t for f in pipe.frontend.frames]) if scan_sensor is None else np.array(scan_t)
-    ctx = RunContext(str(log_path), log.format, log.robot, cfg, dict(log.metadata), t_end - log.start_s, wall, n,
+    read_cpu = events.cpu_s
+    frames_t = pipe.frontend.frames.t.copy() if scan_sensor is None else np.array(scan_t)
+    ctx = RunContext(str(log_path), log.format, log.robot, cfg, dict(log.metadata), t_end - (t0 or 0.0), wall, n,
                      frames_t, _odom_at(pipe, frames_t), damage=str(log.damage) if log.damage else None,
-                     log_warnings=list(log.warnings), cpu_s=cpu)
+                     log_warnings=list(log.warnings), cpu_s=cpu - read_cpu, read_cpu_s=read_cpu)
     if gt:
         arr = np.array(gt)
         ctx.gt_t, ctx.gt = arr[:, 0], arr[:, 1:]
     elif reference is not None:
         ctx.gt_t, ctx.gt = read_reference(reference, float(log.metadata.get("ipc_minus_logger_s", 0.0)))
-    if max_duration is not None and n < len(events):
+    if cut:
         ctx.metadata["prefix_of_log_s"] = float(max_duration)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -138,12 +142,30 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
         pipe.close()
 
 
+class _TimedIterator:
+    """Wraps an event iterator and sums the CPU time of the calling thread spent inside it (s):
+    decoding the log, kept apart from the pipeline's own CPU in the metrics."""
+
+    def __init__(self, events) -> None:
+        self._it, self.cpu_s = iter(events), 0.0
+
+    def __iter__(self) -> "_TimedIterator":
+        return self
+
+    def __next__(self):
+        t = time.thread_time()
+        try:
+            return next(self._it)
+        finally:
+            self.cpu_s += time.thread_time() - t
+
+
 def write_online_outputs(pipe: SlamPipeline, smap: SlamMap, robot: Robot, cfg: SlamConfig, out: str | Path,
                          source: str, duration_s: float, wall_s: float) -> dict:
     """Finish an online pipeline (the ``live`` runner's sink) and write the outputs of the contract
     for it into ``out``, as ``run`` does for a log; returns the metrics."""
     pipe.finish()
-    frames_t = np.array([f.t for f in pipe.frontend.frames])
+    frames_t = pipe.frontend.frames.t.copy()
     ctx = RunContext(source, "live", robot, cfg, {"source": "live"}, duration_s, wall_s, pipe.events,
                      frames_t, _odom_at(pipe, frames_t))
     out = Path(out)
@@ -170,8 +192,7 @@ def write_outputs(pipe: SlamPipeline, smap: SlamMap, ctx: RunContext, out: Path)
     poses = pipe.final_poses or {}
     keys, kf_t, kf, kf_odom, mismatch = keyframe_arrays(pipe, poses)
     scans_t, scans = attach_to_keyframes(ctx.scan_t, ctx.scan_odom, kf_t, kf, kf_odom)
-    odo_t, odo = _valid(np.array([f.t for f in pipe.frontend.frames]),
-                        np.array([f.odom if f.odom is not None else np.full(3, np.nan) for f in pipe.frontend.frames]))
+    odo_t, odo = _valid(pipe.frontend.frames.t.copy(), pipe.frontend.frames.odom.copy())
     icp_t, icp = icp_trajectory(pipe.frontend.candidates, ctx.config.frontend.icp.fuse_with_wheels)
     written = []
     for name, t, p in (("trajectory", kf_t, kf), ("trajectory_scans", scans_t, scans), ("odometry", odo_t, odo),
@@ -260,6 +281,8 @@ def summary_lines(m: dict) -> list[str]:
     lines = [f"log {m['log']} ({m['log_format']}), robot {m['robot']}, config {Path(str(m.get('config'))).name}{over}: "
              f"{m['duration_s']:.1f} s of data in "
              f"{m['wall_s']:.1f} s wall (real-time factor {m['real_time_factor']:.2f}), peak RSS {m['peak_rss_mb']:.0f} MB",
+             *([f"CPU: pipeline {m['cpu_s']:.2f} s (real-time factor {m['real_time_factor_cpu']:.1f}), reading the log "
+                f"{m['read_cpu_s']:.2f} s"] if m.get("cpu_s") and m.get("read_cpu_s") is not None else []),
              f"keyframes {m['keyframes']} of {m['candidates']} candidates; loops {m['loops']}",
              f"icp {m['icp']}", f"dropped {m['dropped'] or 'nothing'}"]
     if m.get("damage"):
@@ -358,6 +381,7 @@ def _metrics(pipe: SlamPipeline, ctx: RunContext, kf_t, kf) -> dict:
             "loops": {"accepted": loops.get("accepted", 0),
                       "rejected": {k: v for k, v in loops.items() if k != "accepted" and v}, "searches": pipe.backend.loops.searches},
             "cpu_s": ctx.cpu_s, "real_time_factor_cpu": ctx.duration_s / ctx.cpu_s if ctx.cpu_s else None,
+            "read_cpu_s": ctx.read_cpu_s,
             "icp": icp, "latency_ms": pipe.latency(), "latency_amortized_ms": amortized_latency(pipe, ctx.config.frontend.merge.accumulate.scans),
             "dropped": pipe.dropped(),
             "wheel_calibration": (pipe.frontend.calibration.report() if not ctx.reused_frontend else
@@ -381,7 +405,7 @@ def _graph_failures(pipe: SlamPipeline, mismatch: dict) -> dict:
 def amortized_latency(pipe: SlamPipeline, window: int) -> dict:
     """Total latency per merged frame (ms) averaged over consecutive windows of ``window`` frames
     (the keyframe work spread over the frames of its candidate): p50 / p99 / max of the window means."""
-    ms = np.array([sum(f.latency.get(s, 0.0) for s in STAGES) for f in pipe.frontend.frames])
+    ms = sum(pipe.frontend.frames.latency_ms(s) for s in STAGES) if len(pipe.frontend.frames) else np.zeros(0)
     n = len(ms) // window
     if n == 0:
         return {"windows": 0, "window_frames": window}

@@ -95,37 +95,38 @@ class _Buf:
 
 
 def stream_mcap(path: str | Path) -> Iterator[RawMessage]:
-    """Yield the messages of an MCAP file (ROS 2 profile) in file order; see the module doc."""
-    data = memoryview(Path(path).read_bytes())
-    if bytes(data[:8]) != MCAP_MAGIC:
-        raise ValueError("not an MCAP file (bad magic)")
-    schemas: dict[int, str] = {}
-    channels: dict[int, tuple[str, str]] = {}  # id -> (topic, msgtype)
-    pos = 8
-    while True:
-        if pos == len(data):
-            raise StreamEnd("file ends without an MCAP footer (recording was not closed)")
-        if pos + 9 > len(data):
-            raise StreamDamage("file cut inside a record header", pos)
-        op = data[pos]
-        length = int.from_bytes(data[pos + 1: pos + 9], "little")
-        body_start = pos + 9
-        if op == 0 or 0x11 <= op < 0x80:
-            raise StreamDamage(f"invalid MCAP record opcode 0x{op:02x}", pos)
-        if body_start + length > len(data):
-            if op == 0x06:  # a cut chunk: recover its complete records when uncompressed
-                yield from _mcap_chunk(data[body_start:], body_start, schemas, channels, cut=True)
-            raise StreamDamage(f"file cut inside a record (opcode 0x{op:02x}, {length} bytes)", pos)
-        body = data[body_start: body_start + length]
-        if op == 0x0F or op == 0x02:  # DataEnd or Footer: every message has been read
-            return
-        if op == 0x06:
-            yield from _mcap_chunk(body, body_start, schemas, channels, cut=False)
-        else:
-            msg = _mcap_record(op, body, body_start, schemas, channels)
-            if msg is not None:
-                yield msg
-        pos = body_start + length
+    """Yield the messages of an MCAP file (ROS 2 profile) in file order; see the module doc. The
+    file is read record by record (memory: one chunk at a time)."""
+    with Path(path).open("rb") as fh:
+        if fh.read(8) != MCAP_MAGIC:
+            raise ValueError("not an MCAP file (bad magic)")
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str]] = {}  # id -> (topic, msgtype)
+        pos = 8
+        while True:
+            head = fh.read(9)
+            if not head:
+                raise StreamEnd("file ends without an MCAP footer (recording was not closed)")
+            if len(head) < 9:
+                raise StreamDamage("file cut inside a record header", pos)
+            op, length = head[0], int.from_bytes(head[1:9], "little")
+            body_start = pos + 9
+            if op == 0 or 0x11 <= op < 0x80:
+                raise StreamDamage(f"invalid MCAP record opcode 0x{op:02x}", pos)
+            if op == 0x0F or op == 0x02:  # DataEnd or Footer: every message has been read
+                return
+            body = memoryview(fh.read(length))
+            if len(body) < length:
+                if op == 0x06:  # a cut chunk: recover its complete records when uncompressed
+                    yield from _mcap_chunk(body, body_start, schemas, channels, cut=True)
+                raise StreamDamage(f"file cut inside a record (opcode 0x{op:02x}, {length} bytes)", pos)
+            if op == 0x06:
+                yield from _mcap_chunk(body, body_start, schemas, channels, cut=False)
+            else:
+                msg = _mcap_record(op, body, body_start, schemas, channels)
+                if msg is not None:
+                    yield msg
+            pos = body_start + length
 
 
 def _mcap_record(op: int, body: memoryview, base: int, schemas: dict[int, str],
@@ -289,3 +290,63 @@ def stream_rosbag1(path: str | Path) -> Iterator[RawMessage]:
             yield from chunk(header, body, offset, cut=True)
     if not seen_index[0]:
         raise StreamEnd("bag ends without its index (recording was not closed)")
+
+
+# --- MCAP summary (index facts without reading the data) --------------------------------------
+
+@dataclass(frozen=True)
+class McapSummary:
+    """The Statistics of an MCAP file's summary section: message count, log time span (ns),
+    messages and message type per topic."""
+
+    total: int
+    start_ns: int
+    end_ns: int
+    counts: dict[str, int]
+    types: dict[str, str]
+
+
+def mcap_summary(path: str | Path) -> McapSummary | None:
+    """The summary of a closed MCAP file (footer -> summary section -> Statistics record), or None
+    when the file has no intact footer, summary or Statistics (cut, still open, corrupt)."""
+    with Path(path).open("rb") as fh:
+        size = fh.seek(0, 2)
+        if size < 8 + 37:
+            return None
+        fh.seek(size - 37)
+        tail = fh.read(37)
+        if tail[29:] != MCAP_MAGIC or tail[0] != 0x02 or int.from_bytes(tail[1:9], "little") != 20:
+            return None
+        start = int.from_bytes(tail[9:17], "little")
+        if not 8 <= start < size - 37:
+            return None
+        fh.seek(start)
+        data = memoryview(fh.read(size - 37 - start))
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, str]] = {}
+    stats, pos = None, 0
+    try:
+        while pos + 9 <= len(data):
+            op, length = data[pos], int.from_bytes(data[pos + 1: pos + 9], "little")
+            body = data[pos + 9: pos + 9 + length]
+            if len(body) != length:
+                return None
+            if op in (0x03, 0x04):
+                _mcap_record(op, body, start + pos + 9, schemas, channels)
+            elif op == 0x0B:
+                stats = _Buf(body, start + pos + 9)
+            pos += 9 + length
+        if stats is None:
+            return None
+        total = stats.u64()
+        stats.u16(), stats.u32(), stats.u32(), stats.u32(), stats.u32()  # schema .. chunk counts
+        t0, t1 = stats.u64(), stats.u64()
+        per = _Buf(stats.take(stats.u32()), 0)
+        counts: dict[str, int] = {}
+        while per.pos < len(per.data):
+            cid, n = per.u16(), per.u64()
+            if cid in channels:
+                counts[channels[cid][0]] = counts.get(channels[cid][0], 0) + n
+    except StreamDamage:
+        return None
+    return McapSummary(total, t0, t1, counts, {topic: typ for topic, typ in channels.values()})
