@@ -13,7 +13,7 @@ D = d (+) s (pose of k in a's frame, first-order covariance), predicted = pose(a
 nearest to ``predicted`` within ``merge_distance`` / ``merge_angle`` (a *recent* node, created within
 ``recent_travel`` m of travel, only within ``recent_merge_distance`` / ``recent_merge_angle``, below the
 keyframe spacing: driving on adds nodes, standing still does not) is the candidate; k attaches to b
-when its local cloud (k and its ``submap_keyframes`` predecessors, on wheel odometry) registers on
+when its local cloud (k at ``predicted`` and its ``submap_keyframes`` predecessors at their estimates) registers on
 b's submap (:meth:`LoopCloser.register_to`: fitness, RMSE, uniqueness), the registration moves it
 less than ``max_correction`` / ``max_correction_angle`` from the prediction, and (b != a) the factor
 a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). Otherwise k becomes node n:
@@ -107,8 +107,8 @@ class ReducedGraph:
         if kf.key != len(self._kf_node):
             raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._kf_node)}")
         self._window.append(kf)
-        self._query = self._local_cloud()
         if kf.key == 0:
+            self._query = self._local_cloud(kf.odom)
             return self._chain_node(item)
         if item.wheel_delta is None:
             raise ValueError(f"keyframe {kf.key} has no wheel increment")
@@ -118,6 +118,7 @@ class ReducedGraph:
         delta[2] = wrap_angle(delta[2])
         pose_a = self.graph.pose(a)
         predicted = compose(pose_a, delta)
+        self._query = self._local_cloud(predicted)
         attached = self._attach(a, delta, cov, predicted, kf.travelled)
         if attached is not None:
             node, offset, offset_cov = attached
@@ -275,11 +276,15 @@ class ReducedGraph:
             raise KeyError(f"keyframe {key} has no points in memory and the reduced graph no store")
         return self.keyframe_xy(key)
 
-    def _local_cloud(self) -> np.ndarray:
-        """The newest keyframe and its predecessors (wheel odometry) in its frame (voxel-thinned)."""
+    def _local_cloud(self, newest: np.ndarray) -> np.ndarray:
+        """The newest keyframe (at pose ``newest``, map) and its predecessors (at their current
+        estimates: node pose (+) offset) in its frame, voxel-thinned."""
         kfs = list(self._window)
-        return join_clouds(kfs[-1].odom, np.array([k.odom for k in kfs]), [self.xy(k.key) for k in kfs],
-                           self.loops.config.voxel_size)
+        poses = [newest]
+        if len(kfs) > 1:
+            nodes = self.graph.poses()
+            poses = [compose(nodes[n], o) for n, o in (self.place_of(k.key) for k in kfs[:-1])] + poses
+        return join_clouds(newest, np.array(poses), [self.xy(k.key) for k in kfs], self.loops.config.voxel_size)
 
     def node_xy(self, node: int) -> np.ndarray:
         """Planar points of node ``node`` (the loop closer's ``stored_xy``)."""

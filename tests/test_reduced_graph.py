@@ -182,14 +182,14 @@ def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path):
 
     red = run_log(_room_bag(tmp_path), tmp_path / "reduced", config=_configs()["reduced"], progress=False)
     assert red["keyframes"] > 120
-    assert red["graph"]["nodes"] < 0.8 * red["keyframes"]                  # measured 82 of 134
+    assert red["graph"]["nodes"] < 0.8 * red["keyframes"]                  # measured 83 of 134
     assert red["graph"]["reduced_graph"]["attached"] == red["keyframes"] - red["graph"]["nodes"]
     out = tmp_path / "reduced"
     assert len(_rows(out / "trajectory.tum")) == red["keyframes"]
     assert len(_rows(out / "trajectory_scans.tum")) == red["merged_frames"]
     assert sum(ln.startswith("VERTEX_SE2") for ln in _rows(out / "graph.g2o")) == red["graph"]["nodes"]
-    assert red["accuracy"]["slam_keyframes"]["ate_rmse_m"] < 0.045          # measured 0.025 m
-    assert red["map"]["f1"] > 0.37                                          # measured 0.387 (full graph 0.386)
+    assert red["accuracy"]["slam_keyframes"]["ate_rmse_m"] < 0.045          # measured 0.030 m
+    assert red["map"]["f1"] > 0.37                                          # measured 0.391 (full graph 0.384)
 
 
 def test_reduced_graph_keeps_full_graph_accuracy_and_worker_bytes(tmp_path):
