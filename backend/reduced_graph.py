@@ -102,7 +102,8 @@ class ReducedGraph:
 
     def add(self, item: "KeyframeInput") -> int | None:
         """Place one keyframe (keys in order 0, 1, ...); returns the new node id, or None when the
-        keyframe was attached. Raises ValueError on a keyframe without its wheel increment."""
+        keyframe was attached. A keyframe without a finite wheel increment becomes a node on the
+        bridge factor (``graph.bridge_sigmas``; counted as ``bridged``)."""
         kf = item.keyframe
         if kf.key != len(self._kf_node):
             raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._kf_node)}")
@@ -110,10 +111,13 @@ class ReducedGraph:
         if kf.key == 0:
             self._query = self._local_cloud(kf.odom)
             return self._chain_node(item)
-        if item.wheel_delta is None:
-            raise ValueError(f"keyframe {kf.key} has no wheel increment")
         a = self._kf_node[-1]
         d = np.asarray(self._kf_offset[-3:])
+        if item.wheel_delta is None or not np.all(np.isfinite(item.wheel_delta)):   # bad input: bridged node
+            self.outcomes["bridged"] += 1
+            guess = compose(self.graph.pose(a), d)
+            self._query = self._local_cloud(guess)
+            return self._edge_node(kf, a, d, np.diag(np.square(self.graph.config.bridge_sigmas)), guess)
         delta, cov = compose_with_covariance(d, self._offset_cov, *self._step(item))
         delta[2] = wrap_angle(delta[2])
         pose_a = self.graph.pose(a)
@@ -218,10 +222,11 @@ class ReducedGraph:
             if chi2 > self.config.fuse_chi2:
                 return False
             self.graph.remove_factor(old[0])
-        fid = self.graph.add_between(i, j, z, cov, "odometry")
         try:
+            fid = self.graph.add_between(i, j, z, cov, "odometry")
             self.graph.update()
-        except GraphUpdateError:   # rolled back: the old factor is active again
+        except (GraphUpdateError, ValueError):   # refused or rolled back: the old factor is active again
+            self.graph.discard_pending()
             return False
         self._pairs[(i, j)] = (fid, z, cov)
         self.outcomes["fused" if old is not None else "edges"] += 1
@@ -236,12 +241,13 @@ class ReducedGraph:
     def _edge_node(self, kf: Keyframe, a: int, delta, cov, guess) -> int:
         """New node n on one odometry factor from node a (the robot was attached to a)."""
         node, graph = self._node(kf), self.graph
-        graph.add_pose(node.key, guess)
-        fid = graph.add_between(a, node.key, delta, cov, "odometry")
         try:
+            graph.add_pose(node.key, guess)
+            fid = graph.add_between(a, node.key, delta, cov, "odometry")
             graph.update()
             self._pairs[(a, node.key)] = (fid, delta, cov)
-        except GraphUpdateError:   # rolled back: enter on the weak bridge factor (counted as bridged)
+        except (GraphUpdateError, ValueError):   # refused or rolled back: enter on the weak bridge factor
+            graph.discard_pending()
             graph.add_pose(node.key, guess)
             graph.add_between(a, node.key, np.nan_to_num(delta), np.diag(np.square(graph.config.bridge_sigmas)), "wheel")
             graph.update()

@@ -44,6 +44,11 @@ backend:
       icp_yaw: true
       doppler_translation: true
       doppler_yaw: false
+      # One radar with a short lever arm (turtlebot3_1radar, 0.07 m) cannot observe the yaw rate, so
+      # the joint (v, w) Doppler solve is refused on every scan (spread < frontend.doppler.min_spread);
+      # true: then solve v alone with w held at the wheel yaw rate (lab_room 120 s: 0 -> 851 k_t
+      # samples, k_t 1.0087 +- 0.006, true 1.008; docs/backend.md "One radar").
+      doppler_speed_only: true
       # ICP steps: enough motion, and ICP constrained along it (the corridor axis sits at the 1 m^2
       # cap of frontend.icp.max_variance, the yaw cap at 0.1 rad^2).
       min_translation: 0.02      # m
@@ -322,6 +327,8 @@ pipeline:
     translation_variance: 0.01   # m^2 per m travelled
     rotation_variance: 0.01      # rad^2 per rad turned
     rotation_per_metre: 0.001    # rad^2 of yaw per m travelled
+    translation_per_radian: 0.0  # m^2 of translation per rad turned (Thrun et al. 2005 sect. 5.4 alpha_2); 0 = none
+                                 # (the earlier model; configs/slam_carmen_radar.yaml needs it, docs/backend.md)
     floor_variance: 1.0e-6       # m^2 / rad^2: keeps a standing robot's covariance invertible
     max_hold: 0.5                # s a query may extrapolate past the last pose (CARMEN ODOM ~ 10-40 Hz)
   redraw_every: 10               # keyframes between two map re-draws without a loop (engineering choice)
