@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mmwave_slam.backend.config import LoopClosureConfig
-from mmwave_slam.backend.kinematics import wrap_angle
+from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.scan_view import ScanFans
 from mmwave_slam.frontend.icp import line_normals, point_to_line_covariance
 
@@ -231,3 +231,15 @@ def downsample(xy: np.ndarray, voxel: float) -> np.ndarray:
     _, inverse, counts = np.unique(code, return_inverse=True, return_counts=True)
     sums = np.column_stack([np.bincount(inverse, xy[:, 0], len(counts)), np.bincount(inverse, xy[:, 1], len(counts))])
     return sums / counts[:, None]
+
+
+def join_clouds(ref, poses, clouds: list[np.ndarray], voxel: float) -> np.ndarray:
+    """Planar clouds (each (N, 2) in its pose's frame; ``poses`` (K, 3)) in the frame of pose ``ref``,
+    joined and thinned by :func:`downsample` (``voxel`` m)."""
+    if len(clouds) == 0:
+        return np.zeros((0, 2))
+    rel = relative_pose(ref, np.asarray(poses, dtype=np.float64).reshape(-1, 3))      # (K, 3), all in one call
+    c, s = np.cos(rel[:, 2]), np.sin(rel[:, 2])
+    rot = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=1)   # (K, 2, 2)
+    parts = [xy @ r.T + t for xy, r, t in zip(clouds, rot, rel[:, :2])]
+    return downsample(np.concatenate(parts), voxel)

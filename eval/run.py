@@ -202,14 +202,17 @@ def write_outputs(pipe: SlamPipeline, smap: SlamMap, ctx: RunContext, out: Path)
             written.append(f"{name}.tum")
     if len(kf):
         values = gtsam.Values()
-        for k in keys:
-            values.insert(k, pose2(poses[k]))
+        for k, pose in pipe.backend.graph_poses({k: poses[k] for k in keys}).items():
+            values.insert(k, pose2(pose))
         write_g2o(pipe.backend.graph.nonlinear_graph(robust=False), values, out / "graph.g2o")
         smap.on_poses_changed(poses)
         smap.save(out / "map")
         written += ["graph.g2o", "map.pgm", "map.yaml", "map.png"]
     metrics = _metrics(pipe, ctx, kf_t, kf)
     metrics["graph_update_failures"] = _graph_failures(pipe, mismatch)
+    reduced = pipe.backend.reduced
+    metrics["graph"] = {"nodes": len(pipe.backend.graph.keys), "factors": len(pipe.backend.graph.factors()),
+                        "reduced_graph": dict(reduced.outcomes) if reduced is not None else None}
     metrics["map_redrawn_keyframes"] = smap.redrawn
     metrics["map_draws"] = smap.draws
     if len(ctx.gt_t) and len(kf):

@@ -212,7 +212,8 @@ def test_local_cloud_matches_per_keyframe_transform_and_reads_each_stored_scan_o
     """The batched ``_join`` gives the per-keyframe se2 transform's points bit for bit, and the LRU of
     stored points makes the add_keyframe windows read each keyframe's store once."""
     from mmwave_slam.backend.keyframes import Keyframe
-    from mmwave_slam.backend.loop_closure import LoopCloser, downsample
+    from mmwave_slam.backend.loop_closure import LoopCloser
+    from mmwave_slam.backend.loop_verify import downsample
     from mmwave_slam.frontend.geometry import se2, transform_xy
 
     rng = np.random.default_rng(3)
