@@ -43,7 +43,7 @@ from mmwave_slam.backend.loop_verify import join_clouds
 from mmwave_slam.frontend.icp import compose
 
 if TYPE_CHECKING:
-    from mmwave_slam.backend.pipeline import KeyframeInput, OnlineBackend
+    from mmwave_slam.backend.graph_backend import KeyframeInput, OnlineBackend
 
 
 def invert(delta, cov) -> tuple[np.ndarray, np.ndarray]:

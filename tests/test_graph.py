@@ -231,7 +231,7 @@ def test_online_backend_falls_back_to_the_wheel_factor(square_case, monkeypatch)
     factor alone and stays usable."""
     from mmwave_slam.backend.graph import GraphUpdateError
     from mmwave_slam.backend.keyframes import Keyframe
-    from mmwave_slam.backend.pipeline import KeyframeInput, OnlineBackend
+    from mmwave_slam.backend.graph_backend import KeyframeInput, OnlineBackend
 
     truth, meas = square_case
     backend = OnlineBackend()
@@ -262,7 +262,7 @@ def test_keyframe_whose_updates_both_fail_is_bridged(square_case, monkeypatch):
     """A keyframe whose update fails with its factors and again on its wheel factor alone enters on
     the weak bridge factor, so the next keyframes still connect (the full-Intel-as-radar failure)."""
     from mmwave_slam.backend.keyframes import Keyframe
-    from mmwave_slam.backend.pipeline import KeyframeInput, OnlineBackend
+    from mmwave_slam.backend.graph_backend import KeyframeInput, OnlineBackend
 
     truth, meas = square_case
     backend = OnlineBackend()
@@ -295,7 +295,7 @@ def test_refused_keyframe_leaves_nothing_queued_and_the_chain_goes_on(square_cas
     without a factor: before the fix that pose entered with the next keyframe, every later update was
     indeterminate and the wheel-only retry raised 'pose k was never added' for each keyframe after."""
     from mmwave_slam.backend.keyframes import Keyframe
-    from mmwave_slam.backend.pipeline import KeyframeInput, OnlineBackend
+    from mmwave_slam.backend.graph_backend import KeyframeInput, OnlineBackend
 
     truth, meas = square_case
     backend = OnlineBackend()

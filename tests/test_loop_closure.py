@@ -11,7 +11,8 @@ from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.loop_closure import REASONS, LoopRecord
 from mmwave_slam.backend.loop_verify import verify
 from mmwave_slam.backend.place_recognition import PlaceDatabase, shifted_distance
-from mmwave_slam.backend.pipeline import GraphBackend, KeyframeInput, OnlineBackend, PipelineSettings
+from mmwave_slam.backend.graph_backend import GraphBackend, KeyframeInput, OnlineBackend
+from mmwave_slam.backend.pipeline import PipelineSettings
 from mmwave_slam.backend.frontend_chain import FrontendChain
 from mmwave_slam.configs.robot import load_robot
 from mmwave_slam.frontend.config import load_frontend_config

@@ -12,7 +12,7 @@ import pytest
 from mmwave_slam.backend.config import BackendConfig, ReducedGraphConfig, load_backend_config
 from mmwave_slam.backend.keyframes import Keyframe
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
-from mmwave_slam.backend.pipeline import GraphBackend, KeyframeInput
+from mmwave_slam.backend.graph_backend import GraphBackend, KeyframeInput
 from mmwave_slam.backend.reduced_graph import fuse, invert
 from mmwave_slam.frontend.icp import compose
 from mmwave_slam.frontend.scan import MergedScan

@@ -147,7 +147,8 @@ def test_carmen_prefix_runs_with_log_odometry(shared_data, tmp_path):
 def test_outputs_pair_exactly_the_keys_of_the_final_estimate(bag, tmp_path, monkeypatch):
     """A keyframe whose update was lost after its graph update (the full-Intel crash) and an update
     whose key is not in the final estimate: the outputs hold exactly the estimate's keys, and say so."""
-    from mmwave_slam.backend.pipeline import GraphBackend, SlamPipeline
+    from mmwave_slam.backend.graph_backend import GraphBackend
+    from mmwave_slam.backend.pipeline import SlamPipeline
 
     real_update, real_finish = GraphBackend.update, SlamPipeline.finish
 
