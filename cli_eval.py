@@ -122,6 +122,9 @@ def add_run(sub: Sub) -> None:
     parser.add_argument("--topic", action="append", metavar="TOPIC=SENSOR", help="map a topic to a sensor (repeatable)")
     parser.add_argument("--reference", help="ground truth outside the log: TUM file or CARMEN *.gfs.log")
     parser.add_argument("--max-duration", type=float, help="stop after this many seconds of data (a prefix run)")
+    parser.add_argument("--pace", type=float, metavar="X", help="replay at X times real time (1 = as recorded, as a live "
+                        "run sees the data: latencies then include no waiting behind a replay that runs ahead of time; "
+                        "default: as fast as possible)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--rerun", metavar="FILE.rrd|spawn", help="log the run to rerun (a .rrd file or a viewer)")
     parser.add_argument("--out", required=True, help="output folder")
@@ -134,7 +137,8 @@ def add_run(sub: Sub) -> None:
         viz = open_logger(args.rerun, None, "run")
         try:
             metrics = run_log(args.log, args.out, args.robot, args.config, parse_topic_map(args.topic),
-                              args.reference, not args.no_progress, args.max_duration, viz=viz)
+                              args.reference, not args.no_progress, args.max_duration, viz=viz,
+                              pace=args.pace)
         except LogError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

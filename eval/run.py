@@ -67,16 +67,19 @@ class RunContext:
 def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot | None = None,
             config: str | Path | SlamConfig | None = None, topic_map: dict | None = None,
             reference: str | Path | None = None, progress: bool = True, max_duration: float | None = None,
-            viz=None, overrides: tuple[tuple[str, str], ...] = ()) -> dict:
+            viz=None, overrides: tuple[tuple[str, str], ...] = (), pace: float | None = None) -> dict:
     """Run SLAM over a log and write every output into ``out_dir``; returns the metrics dict.
 
     ``reference``: optional ground truth outside the log (TUM file or CARMEN ``*.gfs.log``);
     ``max_duration`` (s) stops after that much data (a prefix run, reported); ``viz``: an
     :class:`~mmwave_slam.eval.viz.RerunLogger` (or None) fed every event. ``config`` None: the
     robot's own profile (``Robot.slam_config``, e.g. slam_lidar.yaml for CARMEN lasers);
-    ``overrides``: dotted keys set on top of it. Raises ConfigError / LogError for an unusable
+    ``overrides``: dotted keys set on top of it; ``pace``: replay at that many times real time (1.0 =
+    as the data was recorded, as a live run sees it; None = as fast as possible). Raises ConfigError / LogError for an unusable
     config, robot or log; damage part-way is reported, not raised.
     """
+    if pace is not None and not pace > 0:
+        raise ConfigError(f"pace must be > 0 (times real time), got {pace}")
     if isinstance(config, SlamConfig):
         cfg = config
     elif config is not None:
@@ -103,6 +106,10 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
             break
         n += 1
         t_end = event.t
+        if pace is not None:   # wait for the event's time at ``pace`` x real time, as a live source would deliver it
+            ahead = start + (event.t - t0) / pace - time.perf_counter()
+            if ahead > 0:
+                time.sleep(ahead)
         if isinstance(event, GroundTruthPose):
             gt.append((event.t, event.x, event.y, event.yaw))
         elif isinstance(event, (RadarFrame, LaserScan)) and event.sensor == scan_sensor:
@@ -128,6 +135,8 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
         ctx.gt_t, ctx.gt = read_reference(reference, float(log.metadata.get("ipc_minus_logger_s", 0.0)))
     if cut:
         ctx.metadata["prefix_of_log_s"] = float(max_duration)
+    if pace is not None:
+        ctx.metadata["replay_pace"] = float(pace)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_frontend(out / CACHE_NAME, pipe.frontend.candidates, pipe.frontend.frames, ctx.scan_t, ctx.scan_odom,

@@ -16,6 +16,7 @@ from mmwave_slam.configs.robot import load_robot
 from mmwave_slam.eval import reoptimize as reopt
 from mmwave_slam.eval.run import run_log, summary_lines
 from mmwave_slam.eval.trajectory import read_tum
+from mmwave_slam.configs import ConfigError
 from mmwave_slam.io.bags import write_bag
 from mmwave_slam.mapping.map_io import load_map
 from mmwave_slam.sim.simulator import simulate
@@ -174,3 +175,15 @@ def test_outputs_pair_exactly_the_keys_of_the_final_estimate(bag, tmp_path, monk
     assert len(kf) == m["keyframes"] > 15 and np.all(np.diff(t_kf) > 0)
     assert m["errors"] and "keyframe 10" in m["errors"][0]
     assert m["accuracy"]["slam_keyframes"]["matched"] == len(kf)
+
+
+def test_paced_replay_follows_the_data_clock(bag, tmp_path):
+    """``pace`` replays at that many times real time: 10 s of the log at pace 5 take >= 2 s of wall time
+    and give the same trajectory as the fast replay (outputs never depend on timing); pace <= 0 is refused."""
+    fast = run_log(bag, tmp_path / "fast", progress=False, max_duration=10.0)
+    paced = run_log(bag, tmp_path / "paced", progress=False, max_duration=10.0, pace=5.0)
+    assert paced["wall_s"] >= 0.95 * paced["duration_s"] / 5.0 > fast["wall_s"]
+    assert paced["metadata"]["replay_pace"] == 5.0
+    assert (tmp_path / "paced" / "trajectory.tum").read_bytes() == (tmp_path / "fast" / "trajectory.tum").read_bytes()
+    with pytest.raises(ConfigError, match="pace"):
+        run_log(bag, tmp_path / "bad", progress=False, pace=0.0)
