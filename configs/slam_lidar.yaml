@@ -271,6 +271,8 @@ pipeline:
                                  # worse than the thesis robot's; 0.01 made the graph trust it over ICP
     rotation_variance: 0.05      # LIDAR: rad^2 per rad turned (as above; Intel 200 s ATE 0.23 -> 0.14 m)
     rotation_per_metre: 0.01     # LIDAR: rad^2 of yaw per m travelled (as above)
+    translation_per_radian: 0.01 # LIDAR: m^2 per rad turned, as slam_carmen_radar.yaml: a rotation in place keeps a
+                                 # translation sigma (full Intel 0.170 -> 0.162 m scans, 600 s 0.118 -> 0.109 m)
     floor_variance: 1.0e-6       # m^2 / rad^2: keeps a standing robot's covariance invertible
     max_hold: 0.5                # s a query may extrapolate past the last pose (CARMEN ODOM ~ 10-40 Hz)
   redraw_every: 10               # keyframes between two map re-draws without a loop (engineering choice)
