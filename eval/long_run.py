@@ -133,9 +133,11 @@ def array_bytes(objs, depth: int = 3, seen: set | None = None) -> int:
 
 
 def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s: float = WINDOW_S,
-             quarters: int = QUARTERS, robot: Robot | None = None) -> dict:
+             quarters: int = QUARTERS, robot: Robot | None = None, probe_at: tuple[float, ...] = ()) -> dict:
     """Run the graph pipeline over ``run`` (a simulated run in memory, or its recording opened with
-    ``open_log``: streamed) and return the report dict (see the module doc)."""
+    ``open_log``: streamed) and return the report dict (see the module doc). ``probe_at``: data times
+    (s) at which the bytes held per structure are counted (``eval.memory_probe``; a time past the
+    data's end probes after ``finish``), reported under ``probes``."""
     cfg = config or load_slam_config()
     facts = _facts(run)
     rob = robot or load_robot(facts["robot"])
@@ -153,10 +155,14 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
     marks = {k: [] for k in edges}           # (rss, peak) at each edge crossing
     rss_start = _rss_mib()
     gt = []
+    probes: list[dict] = []
+    todo = sorted(float(t) for t in probe_at)
     wall0, cpu0 = time.perf_counter(), time.process_time()
     n_events = 0
     for ev in run.events if isinstance(run, SimulatedRun) else run.events():
         n_events += 1
+        while todo and ev.t >= todo[0]:
+            probes.append(_probe(todo.pop(0), pipe, smap))
         for k, e in edges.items():
             while len(marks[k]) < len(e) and ev.t >= e[len(marks[k])]:
                 marks[k].append((_rss_mib(), _peak_mib()))
@@ -164,6 +170,8 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
             gt.append((ev.t, ev.x, ev.y, ev.yaw))
         pipe.process(ev)
     final = pipe.finish()
+    while todo:
+        probes.append(_probe(todo.pop(0), pipe, smap))
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     for k, e in edges.items():
         while len(marks[k]) < len(e):
@@ -198,7 +206,17 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
             "ate_rmse_final_m": _rmse(err_final), "ate_rmse_online_m": _rmse(err_online),
             "rss_mib_pipeline_start": rss_start, "rss_mib_end": _rss_mib(), "peak_rss_mib": _peak_mib(),
             "memory_mib": _composition(run, pipe, smap, n_events), "dropped": pipe.dropped(), "errors": len(pipe.errors),
-            "quarters": rows["quarter"], "windows": rows["window"]}
+            "quarters": rows["quarter"], "windows": rows["window"], "probes": probes}
+
+
+def _probe(t: float, pipe, smap: SlamMap) -> dict:
+    """RSS (MiB), keyframes, graph nodes and MiB per structure (``memory_probe``) at data time ``t``."""
+    from mmwave_slam.eval.memory_probe import probe
+
+    cpu = time.process_time()
+    mib = {k: v / MIB for k, v in probe(pipe, smap).items()}
+    return {"t_s": t, "rss_mib": _rss_mib(), "keyframes": len(pipe.updates), "candidates": len(pipe.frontend.candidates),
+            "nodes": len(pipe.backend.graph.keys), "probe_cpu_s": time.process_time() - cpu, "mib": mib}
 
 
 def _ate_errors(pipe, final: dict, gt: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -267,6 +285,27 @@ def table(report: dict, part: str = "quarters") -> list[str]:
     return lines
 
 
+def probe_table(probes: list[dict]) -> list[str]:
+    """Text table of the probes: MiB per structure at each probe time, and the growth between the
+    first and the last probe (total and per keyframe)."""
+    names = list(probes[0]["mib"])
+    lines = [f"{'structure':<58}" + "".join(f"{p['t_s']:>9.0f}s" for p in probes) + f"{'growth':>9} {'B/kf':>7}"]
+    dk = max(probes[-1]["keyframes"] - probes[0]["keyframes"], 1)
+    for n in names + ["(sum)", "RSS", "RSS - sum (C++: gtsam, kiss-icp; allocator)"]:
+        if n == "(sum)":
+            vals = [sum(p["mib"].values()) for p in probes]
+        elif n == "RSS":
+            vals = [p["rss_mib"] for p in probes]
+        elif n.startswith("RSS -"):
+            vals = [p["rss_mib"] - sum(p["mib"].values()) for p in probes]
+        else:
+            vals = [p["mib"].get(n, 0.0) for p in probes]
+        g = vals[-1] - vals[0]
+        lines.append(f"{n:<58}" + "".join(f"{v:10.2f}" for v in vals) + f"{g:9.2f} {g * MIB / dk:7.0f}")
+    lines.append(f"{'keyframes / nodes':<58}" + "".join(f"{p['keyframes']:>5d}/{p['nodes']:<4d}" for p in probes))
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line: simulate, run, print the tables and write DIR/long_run.json."""
     ap = argparse.ArgumentParser(prog="python -m mmwave_slam.eval.long_run", description=__doc__.split("\n")[0])
@@ -275,6 +314,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=None, help="SLAM config YAML (default configs/slam.yaml)")
     ap.add_argument("--window", type=float, default=WINDOW_S, help="window of the second table (s)")
     ap.add_argument("--out", required=True, help="output folder (long_run.json)")
+    ap.add_argument("--probe", type=float, nargs="*", default=(), metavar="S",
+                    help="data times (s) to count the bytes per structure at (eval/memory_probe.py)")
     args = ap.parse_args(argv)
     if args.window <= 0:
         print("error: --window must be positive", file=sys.stderr)
@@ -289,7 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, OSError) as exc:     # ConfigError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    report = {"simulation_wall_s": sim_s, "recording": str(bag), **run_long(open_log(bag), cfg, args.window)}
+    report = {"simulation_wall_s": sim_s, "recording": str(bag), **run_long(open_log(bag), cfg, args.window,
+                                                                            probe_at=tuple(args.probe))}
     (out / "long_run.json").write_text(json.dumps(report, indent=1, default=float))
     print(f"{report['duration_s']:.0f} s {report['world']} / {report['robot']} seed {report['seed']}: "
           f"{report['keyframes']} keyframes, {report['nodes']} graph nodes, {report['factors']} factors, "
@@ -302,6 +344,8 @@ def main(argv: list[str] | None = None) -> int:
     mem = report["memory_mib"]
     print("memory held at the end (MiB of arrays): " + ", ".join(
         f"{k} {v:.1f}" for k, v in mem.items() if k != "counts") + f"; counts {mem['counts']}")
+    if report["probes"]:
+        print("\n".join(probe_table(report["probes"])))
     print(f"wrote {out / 'long_run.json'}")
     return 0
 
