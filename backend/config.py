@@ -64,6 +64,10 @@ class KinematicsConfig(Strict):
     max_hold: float = Field(0.1, ge=0, description="s a query may extrapolate past the last message")
     wheel_rate_noise_density: float = Field(0.01, ge=0, description="rad/s/sqrt(Hz) per wheel")
     wheel_slip_variance: float = Field(0.0025, ge=0, description="rad^2 per rad of wheel travel")
+    # 16384 messages = 5.5 min of the 50 Hz encoder stream in Python lists (the frame path queries the last
+    # second); older ones go to a scratch file, 48 B each (docs/performance.md "Bounding the pipeline's records")
+    history_in_memory: int = Field(16384, ge=1, description="wheel messages kept in RAM (up to twice this); "
+                                   "older ones are read back from a scratch file")
     calibration: WheelCalibrationConfig = WheelCalibrationConfig()
 
 

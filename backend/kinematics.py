@@ -17,13 +17,13 @@ Integrators over one step of length ``dt`` at constant ``(v, omega)`` (``phi = o
 from __future__ import annotations
 
 import math
-from bisect import bisect_right
 from typing import Literal
 
 import numpy as np
 
 from mmwave_slam.frontend.geometry import compose_increments, relative_pose, wrap_angle  # noqa: F401 (re-exported)
 from mmwave_slam.backend.config import KinematicsConfig
+from mmwave_slam.backend.wheel_history import WheelHistory
 from mmwave_slam.io.events import WheelSpeeds
 
 Method = Literal["euler", "rk2", "exact"]
@@ -247,9 +247,8 @@ class WheelOdometry:
         self.wheel_base = float(wheel_base)
         self.config = config or KinematicsConfig()
         self.dropped: dict[str, int] = {"not_after_previous": 0, "non_finite": 0}
-        self._t: list[float] = []
-        self._w: list[tuple[float, float]] = []
-        self._poses: list[tuple[float, float, float]] = []  # pose at each message time
+        # messages (t, rates) and the pose at each; the old ones spilled to a scratch file
+        self.history = WheelHistory(self.config.history_in_memory)
 
     @classmethod
     def from_robot(cls, robot, config: KinematicsConfig | None = None) -> "WheelOdometry":
@@ -257,45 +256,47 @@ class WheelOdometry:
         return cls(robot.drive.wheel_radius, robot.drive.wheel_base, config)
 
     def __len__(self) -> int:
-        return len(self._t)
+        return len(self.history)
 
     @property
     def t_start(self) -> float:
         self._require_data()
-        return self._t[0]
+        return self.history.first_t
 
     @property
     def t_end(self) -> float:
         """Time of the last accepted message (s)."""
         self._require_data()
-        return self._t[-1]
+        return self.history.t[-1]
 
     def add(self, msg: WheelSpeeds) -> bool:
         """Consume one message; returns False (and counts it) when it is dropped."""
         if not (math.isfinite(msg.t) and math.isfinite(msg.left) and math.isfinite(msg.right)):
             self.dropped["non_finite"] += 1
             return False
-        if self._t and msg.t <= self._t[-1]:
+        h = self.history
+        if h.t and msg.t <= h.t[-1]:
             self.dropped["not_after_previous"] += 1
             return False
-        if self._t:
-            wl, wr = self._interval_rates(len(self._t) - 1, (msg.left, msg.right))
-            self._poses.append(self._step(self._poses[-1], float(msg.t) - self._t[-1], wl, wr))
+        if h.t:
+            wl, wr = self._interval_rates(len(h) - 1, (msg.left, msg.right))
+            pose = self._step(h.p[-1], float(msg.t) - h.t[-1], wl, wr)
         else:
-            self._poses.append((0.0, 0.0, 0.0))
-        self._t.append(float(msg.t))
-        self._w.append((float(msg.left), float(msg.right)))
+            pose = (0.0, 0.0, 0.0)
+        h.append(float(msg.t), (float(msg.left), float(msg.right)), pose)
         return True
 
     def pose(self, t: float) -> np.ndarray:
         """Pose (x m, y m, yaw rad, yaw not wrapped) in ``odom`` at time ``t`` (s)."""
         self._check_time(t)
-        k = bisect_right(self._t, t) - 1
-        if t == self._t[k]:
-            return np.array(self._poses[k])
+        h = self.history
+        k = h.bisect(t) - 1
+        tk = h.time(k)
+        if t == tk:
+            return np.array(h.pose(k))
         # [t_k, t] is one held-rate step: the scalar closed form (step_pose), no numpy per call
-        wl, wr = self._interval_rates(k, self._w[k + 1] if k + 1 < len(self._w) else None)
-        return np.array(self._step(self._poses[k], t - self._t[k], wl, wr))
+        wl, wr = self._interval_rates(k, h.rates(k + 1) if k + 1 < len(h) else None)
+        return np.array(self._step(h.pose(k), t - tk, wl, wr))
 
     def increment(self, t0: float, t1: float) -> np.ndarray:
         """(dx, dy, dyaw) from ``t0`` to ``t1`` in the frame of the pose at ``t0``."""
@@ -326,31 +327,34 @@ class WheelOdometry:
 
     def _interval_rates(self, k: int, following: tuple[float, float] | None) -> tuple[float, float]:
         """Wheel rates held on [t_k, t_k+1) (``following`` = the rates of message k + 1, if any)."""
-        wl, wr = self._w[k]
+        wl, wr = self.history.rates(k)
         if self.config.hold == "mean" and following is not None:
             return (wl + following[0]) / 2.0, (wr + following[1]) / 2.0
         return wl, wr
 
     def _segments(self, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Steps (dt, w_left, w_right) covering [t0, t1], split at message times."""
-        i0 = bisect_right(self._t, t0)
-        i1 = bisect_right(self._t, t1, lo=i0)
-        knots = np.array([t0, *self._t[i0:i1], t1]) if t1 > t0 else np.array([t0])
-        if t1 > t0 and i1 > i0 and self._t[i1 - 1] == t1:
+        h = self.history
+        i0 = h.bisect(t0)
+        i1 = max(h.bisect(t1), i0)
+        inner = h.times(i0, i1)
+        knots = np.array([t0, *inner, t1]) if t1 > t0 else np.array([t0])
+        if t1 > t0 and i1 > i0 and inner[-1] == t1:
             knots = knots[:-1]
-        first = i0 - 1
-        rates = [self._interval_rates(k, self._w[k + 1] if k + 1 < len(self._w) else None)
+        first, n = i0 - 1, len(h)
+        rates = [self._interval_rates(k, h.rates(k + 1) if k + 1 < n else None)
                  for k in range(first, first + len(knots) - 1)]
         w = np.array(rates, dtype=np.float64).reshape(-1, 2)
         return np.diff(knots), w[:, 0], w[:, 1]
 
     def _require_data(self) -> None:
-        if not self._t:
+        if not self.history.t:
             raise ValueError("no wheel-speed message received yet")
 
     def _check_time(self, t: float) -> None:
         self._require_data()
-        if not math.isfinite(t) or t < self._t[0] or t > self._t[-1] + self.config.max_hold:
+        h = self.history
+        if not math.isfinite(t) or t < h.first_t or t > h.t[-1] + self.config.max_hold:
             raise ValueError(
-                f"no wheel odometry at t={t:.6f} s: messages cover {self._t[0]:.6f}-{self._t[-1]:.6f} s "
+                f"no wheel odometry at t={t:.6f} s: messages cover {h.first_t:.6f}-{h.t[-1]:.6f} s "
                 f"(+{self.config.max_hold} s hold)")

@@ -22,6 +22,10 @@ backend:
     # (engineering estimate in the range of the alpha parameters of Thrun et al.,
     # Probabilistic Robotics, 2005, sect. 5.4; the thesis's gmapping srr/stt are 0.01-0.02).
     wheel_slip_variance: 0.0025
+    # Wheel messages kept in RAM (up to twice this; older ones in a scratch file, read back by
+    # pose(t) at old times, e.g. the run's odometry at every frame): 16384 = 5.5 min at 50 Hz
+    # (docs/performance.md "Bounding the pipeline's records").
+    history_in_memory: 16384
     # Online wheel calibration (backend/calibration.py, docs/backend.md "Wheel calibration"):
     # true translation = k_t x wheel translation, true yaw = k_yaw x wheel yaw, estimated by
     # recursive weighted least squares from Doppler ego-velocities and well-constrained ICP steps.

@@ -26,6 +26,10 @@ backend:
     # (engineering estimate in the range of the alpha parameters of Thrun et al.,
     # Probabilistic Robotics, 2005, sect. 5.4; the thesis's gmapping srr/stt are 0.01-0.02).
     wheel_slip_variance: 0.0025
+    # Wheel messages kept in RAM (up to twice this; older ones in a scratch file, read back by
+    # pose(t) at old times, e.g. the run's odometry at every frame): 16384 = 5.5 min at 50 Hz
+    # (docs/performance.md "Bounding the pipeline's records").
+    history_in_memory: 16384
   optimize:
     method: lm               # lm | gn | dogleg (gtsam nonlinear optimizers)
     init: file               # file | chordal | spanning_tree

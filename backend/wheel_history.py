@@ -1,0 +1,117 @@
+"""The wheel odometry's message history, with old messages spilled to an anonymous scratch file.
+
+:class:`~mmwave_slam.backend.kinematics.WheelOdometry` answers ``pose(t)`` at any past time (the run's
+outputs query every merged frame's time at the end), so it keeps every message: time (s), wheel rates
+(left, right rad/s) and the integrated pose at it (x, y m, yaw rad, ``odom``). The newest ``keep`` to
+``2 keep`` messages stay in Python lists (the frame path's queries are recent: scalar access, no numpy);
+the older ones go to the file in chunks of ``keep`` rows of six float64 (48 bytes a message, lossless:
+a value read back is the float written), and only each chunk's first time stays in RAM. Reading an old
+message loads its chunk (one chunk cached: the end-of-run queries come in time order).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from bisect import bisect_right
+
+import numpy as np
+
+ROW = 6   # t, w_left, w_right, x, y, yaw (float64 each)
+
+
+class WheelHistory:
+    """Messages by index 0, 1, ... (see the module doc); times strictly increasing (the caller checks)."""
+
+    def __init__(self, keep: int = 16384):
+        if keep < 1:
+            raise ValueError(f"keep must be at least 1 message, got {keep}")
+        self.keep = keep
+        self.t: list[float] = []                        # recent messages, from index ``base``
+        self.w: list[tuple[float, float]] = []
+        self.p: list[tuple[float, float, float]] = []
+        self.base = 0                                   # messages spilled to the file
+        self._chunk_t0: list[float] = []                # first time of each spilled chunk
+        self._file = None
+        self._cached: tuple[int, tuple[np.ndarray, list[list[float]]]] | None = None
+
+    def __len__(self) -> int:
+        return self.base + len(self.t)
+
+    @property
+    def first_t(self) -> float:
+        return self._chunk_t0[0] if self._chunk_t0 else self.t[0]
+
+    @property
+    def spilled_bytes(self) -> int:
+        """Bytes in the scratch file."""
+        return self.base * ROW * 8
+
+    def append(self, t: float, w: tuple[float, float], p: tuple[float, float, float]) -> None:
+        """Add message (time s, rates rad/s, pose at it); spills the oldest ``keep`` once ``2 keep`` are held."""
+        self.t.append(t)
+        self.w.append(w)
+        self.p.append(p)
+        if len(self.t) >= 2 * self.keep:
+            self._spill()
+
+    def bisect(self, t: float) -> int:
+        """Number of messages with time <= ``t`` (``bisect_right`` over every message time)."""
+        if self.t and t >= self.t[0]:
+            return self.base + bisect_right(self.t, t)
+        c = bisect_right(self._chunk_t0, t) - 1
+        if c < 0:
+            return 0
+        return c * self.keep + int(np.searchsorted(self._chunk(c)[0], t, side="right"))
+
+    def time(self, k: int) -> float:
+        return self.t[k - self.base] if k >= self.base else self._row(k)[0]
+
+    def rates(self, k: int) -> tuple[float, float]:
+        if k >= self.base:
+            return self.w[k - self.base]
+        r = self._row(k)
+        return r[1], r[2]
+
+    def pose(self, k: int) -> tuple[float, float, float]:
+        if k >= self.base:
+            return self.p[k - self.base]
+        r = self._row(k)
+        return r[3], r[4], r[5]
+
+    def times(self, i0: int, i1: int) -> list[float]:
+        """Times of messages ``i0 <= k < i1``."""
+        if i0 >= self.base:
+            return self.t[i0 - self.base: i1 - self.base]
+        return [self.time(k) for k in range(i0, i1)]
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    # --- internals ---------------------------------------------------------------------------
+
+    def _spill(self) -> None:
+        n = self.keep
+        rows = np.column_stack([np.array(self.t[:n]), np.array(self.w[:n]), np.array(self.p[:n])])
+        if self._file is None:
+            self._file = tempfile.TemporaryFile(prefix="mmwave-wheels-")
+        self._file.seek(self.base * ROW * 8)
+        self._file.write(np.ascontiguousarray(rows, dtype=np.float64).tobytes())
+        self._chunk_t0.append(self.t[0])
+        del self.t[:n], self.w[:n], self.p[:n]
+        self.base += n
+
+    def _chunk(self, c: int) -> tuple[np.ndarray, list[list[float]]]:
+        """Spilled chunk ``c``: its times (array) and rows (lists of Python floats)."""
+        if self._cached is None or self._cached[0] != c:
+            self._file.seek(c * self.keep * ROW * 8)
+            raw = self._file.read(self.keep * ROW * 8)
+            if len(raw) != self.keep * ROW * 8:
+                raise OSError(f"wheel history chunk {c} is cut ({len(raw)} bytes)")
+            a = np.frombuffer(raw, dtype=np.float64).reshape(self.keep, ROW)
+            self._cached = (c, (a[:, 0].copy(), a.tolist()))
+        return self._cached[1]
+
+    def _row(self, k: int) -> list[float]:
+        return self._chunk(k // self.keep)[1][k % self.keep]

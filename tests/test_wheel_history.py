@@ -1,0 +1,53 @@
+"""backend/wheel_history.py: the wheel odometry with most of its messages spilled to the scratch file
+answers every query bit for bit as with all of them in RAM; the RAM part stays bounded."""
+
+import numpy as np
+import pytest
+
+from mmwave_slam.backend.config import KinematicsConfig
+from mmwave_slam.backend.kinematics import WheelOdometry
+from mmwave_slam.backend.wheel_history import WheelHistory
+from mmwave_slam.io.events import WheelSpeeds
+
+
+def _pair(hold: str, keep: int, n: int = 2000, seed: int = 3):
+    rng = np.random.default_rng(seed)
+    t = 5.0 + np.cumsum(rng.uniform(0.005, 0.04, n))
+    w = rng.normal(2.0, 1.5, (n, 2))
+    odos = []
+    for k in (keep, 10 * n):
+        odo = WheelOdometry(0.05, 0.3, KinematicsConfig(hold=hold, history_in_memory=k))
+        for ti, (wl, wr) in zip(t, w):
+            assert odo.add(WheelSpeeds(float(ti), float(wl), float(wr)))
+        odos.append(odo)
+    return t, odos, rng
+
+
+@pytest.mark.parametrize("hold", ["zoh", "mean"])
+def test_spilled_history_answers_bit_for_bit(hold):
+    t, (small, full), rng = _pair(hold, keep=37)
+    assert small.history.base >= 2000 - 2 * 37 and len(small.history.t) < 2 * 37    # nearly all on disk
+    assert full.history.base == 0 and len(small) == len(full) == 2000
+    assert small.t_start == full.t_start and small.t_end == full.t_end
+    queries = np.concatenate([rng.uniform(t[0], t[-1] + 0.05, 300), t[::97], [t[0], t[-1], t[36], t[37], t[74]]])
+    for q in queries:                                    # random order: chunks re-read as needed
+        np.testing.assert_array_equal(small.pose(float(q)), full.pose(float(q)))
+    for a, b in rng.uniform(t[0], t[-1], (60, 2)):
+        a, b = sorted((float(a), float(b)))
+        for x, y in zip(small.increment_with_covariance(a, b), full.increment_with_covariance(a, b)):
+            np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError):
+        small.pose(t[0] - 1e-3)
+    small.history.close()
+
+
+def test_history_index_and_rows():
+    h = WheelHistory(keep=3)
+    for k in range(10):
+        h.append(float(k), (k + 0.5, -k), (k, 2.0 * k, -1.0))
+    assert len(h) == 10 and h.base == 6 and h.spilled_bytes == 6 * 48
+    assert [h.bisect(x) for x in (-1.0, 0.0, 2.5, 3.0, 5.9, 6.0, 9.0, 99.0)] == [0, 1, 3, 4, 6, 7, 10, 10]
+    assert h.times(1, 8) == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]
+    assert h.rates(4) == (4.5, -4.0) and h.pose(2) == (2.0, 4.0, -1.0) and h.time(0) == 0.0 == h.first_t
+    with pytest.raises(ValueError):
+        WheelHistory(keep=0)
