@@ -152,8 +152,12 @@ class GraphBackend:
         self.config = config
         self.selector = KeyframeSelector(config.keyframes)
         self.online = OnlineBackend(config)
-        #: the reduced pose graph when ``backend.reduced_graph.enabled`` (graph keys are then node ids)
-        self.reduced = ReducedGraph(self.online, config.reduced_graph) if config.reduced_graph.enabled else None
+        #: the reduced pose graph when ``backend.reduced_graph.enabled`` (graph keys are then node ids);
+        #: with ``full_graph_nodes`` N > 0 it takes over the full graph once that holds N nodes
+        rg = config.reduced_graph
+        self.reduced = ReducedGraph(self.online, rg) if rg.enabled and rg.full_graph_nodes == 0 else None
+        self._keyframe_xy: Callable[[int], np.ndarray] | None = None
+        self.switch_refused = ""   # why the full graph could not be handed over (kept full), if so
         self.keyframe_candidates: list[int] = []
         self._since: list[Candidate] = []
 
@@ -187,6 +191,7 @@ class GraphBackend:
         Touches only the graph and the loop closer (safe on a worker thread, one at a time)."""
         kf, icp = item.keyframe, item.icp
         start = time.perf_counter()
+        self._switch_when_full()
         if self.reduced is None:
             self.online.add(item, search_loops=False)
             mid = time.perf_counter()
@@ -200,6 +205,20 @@ class GraphBackend:
         return KeyframeUpdate(kf.key, cand.index, cand.t, self.latest(), kf, icp, loops,
                               (mid - start) * 1e3, (end - mid) * 1e3, len(self.graph.update_seconds),
                               len(self.graph.keys))
+
+    def _switch_when_full(self) -> None:
+        """Hand the full graph to a reduced graph once it holds ``reduced_graph.full_graph_nodes`` nodes."""
+        rg = self.config.reduced_graph
+        if (self.reduced is not None or not rg.enabled or self.switch_refused
+                or len(self.graph.keys) < rg.full_graph_nodes):
+            return
+        try:
+            self.reduced = ReducedGraph.adopt(self.online, rg, self.loops.keyframes[:len(self.graph.keys)])
+        except ValueError as exc:   # a keyframe lost its graph update: stay on the full graph
+            self.switch_refused = str(exc)
+            return
+        if self._keyframe_xy is not None:
+            self.set_scan_source(self._keyframe_xy)
 
     def poses(self, values=None) -> dict[int, np.ndarray]:
         """Every keyframe's pose (key -> (x, y, yaw)): the current iSAM2 estimate, or from the graph
@@ -220,6 +239,7 @@ class GraphBackend:
     def set_scan_source(self, keyframe_xy: Callable[[int], np.ndarray]) -> None:
         """Where the loop closer (and the reduced graph) read a keyframe's planar points (key -> (N, 2))
         once its ``xy`` was released."""
+        self._keyframe_xy = keyframe_xy
         if self.reduced is None:
             self.loops.stored_xy = keyframe_xy
         else:

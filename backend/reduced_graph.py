@@ -99,6 +99,23 @@ class ReducedGraph:
         self.keyframe_xy: Callable[[int], np.ndarray] | None = None
         self.outcomes: Counter = Counter()   # per keyframe: node / attached / refused_<why>; edges: fused / edges
 
+    @classmethod
+    def adopt(cls, online: "OnlineBackend", config: ReducedGraphConfig, keyframes: list[Keyframe]) -> "ReducedGraph":
+        """A reduced graph taking over a full graph built so far: ``keyframes`` (keys 0..n-1, each
+        the graph pose of the same key) become nodes 0..n-1 with zero offsets (outcome ``adopted``)."""
+        n = len(keyframes)
+        if [k.key for k in keyframes] != list(range(n)) or list(online.graph.keys) != list(range(n)):
+            raise ValueError(f"adopt needs keyframes and graph keys 0..{n - 1} (graph has {len(online.graph.keys)})")
+        out = cls(online, config)
+        for kf in keyframes:
+            out.node_keyframe.append(kf.key)
+            out._node_travelled.append(kf.travelled)
+            out._kf_node.append(kf.key)
+        out._kf_offset.extend([0.0] * (3 * n))
+        out._window.extend(keyframes[-out._window.maxlen:])
+        out.outcomes["adopted"] = n
+        return out
+
     # --- feeding -----------------------------------------------------------------------------
 
     def add(self, item: "KeyframeInput") -> int | None:

@@ -121,6 +121,42 @@ def test_without_the_reduced_graph_every_keyframe_is_a_node():
     assert [n for n, _ in per_lap] == [LAP + 1, 2 * LAP + 1]
 
 
+def _budget_backend(nodes: int) -> GraphBackend:
+    cfg = load_backend_config()
+    rg = cfg.reduced_graph.model_copy(update={"enabled": True, "full_graph_nodes": nodes})
+    return GraphBackend(cfg.model_copy(update={"reduced_graph": rg}))
+
+
+def test_budget_keeps_the_full_graph_until_it_is_full():
+    """full_graph_nodes N: the full graph's exact poses until N nodes, then keyframes attach (lap 3
+    adds nearly no node); a budget the run never reaches is the full graph itself."""
+    items, truth = _laps(3, seed=6)
+    budget = LAP + 20
+    full, small, big = GraphBackend(load_backend_config()), _budget_backend(budget), _budget_backend(10 * LAP)
+    for b in (full, small, big):
+        b.set_scan_source(lambda key: items[key].keyframe.xy)
+    nodes = []
+    for item in items:
+        cand = SimpleNamespace(index=item.keyframe.key, t=item.keyframe.t)
+        ups = [b.update(item, cand) for b in (full, small, big)]
+        np.testing.assert_array_equal(ups[0].pose, ups[2].pose)           # never switched: the same numbers
+        if item.keyframe.key < budget:
+            np.testing.assert_array_equal(ups[0].pose, ups[1].pose)       # before the switch: identical
+            assert small.reduced is None
+        nodes.append(ups[1].graph_nodes)
+    assert big.reduced is None and len(big.graph.keys) == 3 * LAP + 1
+    red = small.reduced
+    assert red is not None and red.outcomes["adopted"] == budget and not small.switch_refused
+    assert red.outcomes["attached"] >= 0.8 * LAP, red.outcomes            # most of lap 3 attached
+    assert nodes[-1] - nodes[2 * LAP] <= 0.15 * LAP, nodes[-1]            # lap 3: (nearly) no new node
+    poses = small.poses()
+    est = np.array([poses[k] for k in range(len(truth))])
+    err = np.hypot(*(est[:, :2] - truth[:, :2]).T)
+    assert np.sqrt(np.mean(err[budget:] ** 2)) < 0.05, np.sqrt(np.mean(err[budget:] ** 2))
+    for k in range(budget):                                               # adopted nodes: keyframe k = node k
+        assert red.place_of(k)[0] == k and not red.place_of(k)[1].any()
+
+
 def test_fuse_and_invert():
     z, c = np.array([0.5, -0.2, 0.3]), np.diag([0.01, 0.04, 0.001])
     zf, cf, chi2 = fuse(z, c, z, c)
