@@ -32,6 +32,7 @@ from mmwave_slam.backend.frontend_chain import FRONTEND_STAGES, FrontendChain
 from mmwave_slam.backend.graph_backend import MAX_ERRORS_KEPT, GraphBackend, KeyframeInput, KeyframeUpdate
 from mmwave_slam.backend.keyframe_store import ScanStore
 from mmwave_slam.backend.keyframes import Keyframe, planar_xy
+from mmwave_slam.backend.record_log import CandidateLog, UpdateLog
 from mmwave_slam.backend.kinematics import relative_pose
 from mmwave_slam.configs.robot import Robot, Strict
 from mmwave_slam.frontend.config import FrontendConfig
@@ -52,6 +53,9 @@ class PipelineConfig(Strict):
                               "run on the worker thread when a new one is added (0: on the frame path)")
     # 64 decoded scans: a loop submap needs 2 x submap_keyframes + 1 = 13; measured: no CPU change (docs/performance.md)
     scan_cache: int = Field(64, ge=1, description="candidate scans kept decoded in RAM; the others are on disk")
+    # 64 > keyframe_lag + the candidates between two keyframes; measured: docs/performance.md "Bounding the pipeline's records"
+    records_in_memory: int = Field(64, ge=1, description="newest candidates / keyframe updates kept as objects; "
+                                   "older ones as compact rows (backend/record_log.py)")
 
 
 @dataclass
@@ -78,7 +82,9 @@ class SlamPipeline:
         self.backend = GraphBackend(config.backend)
         self.on_keyframe: list[Callable[[KeyframeUpdate], None]] = []
         self.on_poses_changed: list[Callable[[dict[int, np.ndarray]], None]] = []
-        self.updates: list[KeyframeUpdate] = []
+        keep = config.pipeline.records_in_memory
+        self.frontend.candidates = CandidateLog(keep)     # old candidates as compact rows
+        self.updates: UpdateLog = UpdateLog(self._candidate_icp, keep)   # KeyframeUpdates, old ones as rows
         self.errors: list[str] = []
         self.error_counts: Counter = Counter()
         self.events = 0
@@ -142,9 +148,14 @@ class SlamPipeline:
 
     def candidate_scan(self, index: int):
         """The scan (MergedScan, base_link) of candidate ``index``: in memory, else from the store."""
-        cand = self.frontend.candidates[index] if index < len(self.frontend.candidates) else None
+        cand = self.frontend.candidates.recent(index)
         scan = cand.scan if cand is not None and cand.index == index else None
         return scan if scan is not None else self.store.get(index)
+
+    def _candidate_icp(self, index: int):
+        """The ICP step candidate ``index`` carries (None for an unknown index)."""
+        cands = self.frontend.candidates
+        return cands[index].icp if 0 <= index < len(cands) else None
 
     def keyframe_scan(self, key: int):
         """The scan (MergedScan, base_link) of keyframe ``key`` (KeyError for an unknown key)."""
@@ -154,7 +165,7 @@ class SlamPipeline:
         """Feed candidates computed by an earlier run (``reoptimize``) instead of events; ``frames``
         (FrameRecord list) replace the frame records (frontend latencies kept, graph/loop re-measured)."""
         self.frontend.frames = FrameTable.of(frames, FRONTEND_STAGES)
-        self.frontend.candidates = list(candidates)
+        self.frontend.candidates = CandidateLog.of(candidates, self.config.pipeline.records_in_memory)
         return self._candidates(list(candidates)) + self._join()
 
     # --- reading -----------------------------------------------------------------------------
@@ -299,8 +310,9 @@ class SlamPipeline:
         if index is None or index not in self.store:
             return
         kf.scan, kf.xy = None, None
-        if index < len(self.frontend.candidates) and self.frontend.candidates[index].index == index:
-            self.frontend.candidates[index].scan = None
+        cand = self.frontend.candidates.recent(index)
+        if cand is not None and cand.index == index:
+            cand.scan = None
 
     def _notify_poses(self, poses: dict[int, np.ndarray]) -> None:
         self._since_redraw = 0

@@ -37,7 +37,8 @@ def frontend_hash(config, robot, log_path: str | Path) -> str:
     path = Path(log_path)
     stat = path.stat() if path.exists() else None
     key = {"frontend": config.frontend.model_dump(mode="json"),
-           "kinematics": config.backend.kinematics.model_dump(mode="json"),
+           # history_in_memory only says where old wheel messages are kept (RAM or scratch file), not what they are
+           "kinematics": config.backend.kinematics.model_dump(mode="json", exclude={"history_in_memory"}),
            "pose_odometry": config.pipeline.pose_odometry.model_dump(mode="json"),
            "seed": config.pipeline.seed, "robot": robot.model_dump(mode="json"),
            "log": [str(path.resolve()), stat.st_size if stat else None, stat.st_mtime_ns if stat else None]}

@@ -211,11 +211,11 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
 
 def _probe(t: float, pipe, smap: SlamMap) -> dict:
     """RSS (MiB), keyframes, graph nodes and MiB per structure (``memory_probe``) at data time ``t``."""
-    from mmwave_slam.eval.memory_probe import probe
+    from mmwave_slam.eval.memory_probe import malloc_bytes, probe
 
     cpu = time.process_time()
     mib = {k: v / MIB for k, v in probe(pipe, smap).items()}
-    return {"t_s": t, "rss_mib": _rss_mib(), "keyframes": len(pipe.updates), "candidates": len(pipe.frontend.candidates),
+    return {"t_s": t, "rss_mib": _rss_mib(), "malloc_mib": {k: v / MIB for k, v in malloc_bytes().items()}, "keyframes": len(pipe.updates), "candidates": len(pipe.frontend.candidates),
             "nodes": len(pipe.backend.graph.keys), "probe_cpu_s": time.process_time() - cpu, "mib": mib}
 
 
@@ -302,6 +302,9 @@ def probe_table(probes: list[dict]) -> list[str]:
             vals = [p["mib"].get(n, 0.0) for p in probes]
         g = vals[-1] - vals[0]
         lines.append(f"{n:<58}" + "".join(f"{v:10.2f}" for v in vals) + f"{g:9.2f} {g * MIB / dk:7.0f}")
+    for k in probes[0].get("malloc_mib", {}):
+        vals = [p["malloc_mib"][k] for p in probes]
+        lines.append(f"{'glibc malloc ' + k:<58}" + "".join(f"{v:10.2f}" for v in vals) + f"{vals[-1] - vals[0]:9.2f}")
     lines.append(f"{'keyframes / nodes':<58}" + "".join(f"{p['keyframes']:>5d}/{p['nodes']:<4d}" for p in probes))
     return lines
 

@@ -11,6 +11,7 @@ growth minus the growth of every root (:func:`pipeline_owners`, ``long_run --pro
 
 from __future__ import annotations
 
+import ctypes
 import gc
 import sys
 import threading
@@ -54,6 +55,24 @@ def owner_bytes(roots: dict[str, object], stop: list[object] = ()) -> dict[str, 
             stack.extend(gc.get_referents(obj))
         out[name] = total
     return out
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in
+                ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+
+def malloc_bytes() -> dict[str, int]:
+    """glibc's heap (``mallinfo2``): bytes ``in_use`` (allocated chunks + mmapped blocks: numpy data, C++
+    objects such as gtsam's, large Python buffers) and ``free_in_heap`` (freed, not returned to the OS:
+    fragmentation); empty where glibc >= 2.33 is not the allocator."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallinfo2.restype = _MallInfo2
+        m = libc.mallinfo2()
+    except (OSError, AttributeError):
+        return {}
+    return {"in_use": int(m.uordblks + m.hblkhd), "free_in_heap": int(m.fordblks)}
 
 
 def pipeline_owners(pipe, smap=None) -> tuple[dict[str, object], list[object]]:
