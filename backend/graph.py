@@ -65,8 +65,8 @@ class FactorRecord:
     measured: np.ndarray
     covariance: np.ndarray
     robust: bool
-    factor: gtsam.NonlinearFactor
-    gaussian: gtsam.NonlinearFactor
+    factor: gtsam.NonlinearFactor | None        # None once removed from iSAM2 (memory freed)
+    gaussian: gtsam.NonlinearFactor | None
     slot: int | None = None
     active: bool = True
 
@@ -200,6 +200,8 @@ class PoseGraph:
         self.update_seconds.append(time.perf_counter() - start)
         for rec, slot in zip(self._new_factors, result.getNewFactorsIndices()):
             rec.slot = int(slot)
+        for rec in self._remove:   # out of iSAM2 for good and never read again: free the C++ factors (~0.5 kB each)
+            rec.factor = rec.gaussian = None
         self._new_factors, self._remove, self._new_values = [], [], gtsam.Values()
         self._estimate, self._poses = None, None
         return result
