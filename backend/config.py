@@ -175,9 +175,9 @@ class ReducedGraphConfig(Strict):
 
     enabled: bool = Field(False, description="attach keyframes to existing nodes (the graph grows with the area)")
     # 0 = the reduced graph from the first keyframe (Johannsson et al.); N > 0 = the full graph (every
-    # keyframe a node, byte-identical to enabled: false) until it holds N nodes, then the reduced graph
-    # (docs/backend.md "Reduced pose graph"; the value in slam.yaml is measured in docs/performance.md)
-    full_graph_nodes: int = Field(0, ge=0, description="nodes the full graph may hold before keyframes attach")
+    # keyframe a node, byte-identical to enabled: false) until it holds N nodes, then the reduced graph.
+    # 1000: 2.7 round trips of the 200 s corridor, measured in docs/performance.md "Bounded memory"
+    full_graph_nodes: int = Field(1000, ge=0, description="nodes the full graph may hold before keyframes attach")
     merge_distance: float = Field(0.3, gt=0, description="m; a node this close to the predicted pose may take it")
     merge_angle: float = Field(0.3, gt=0, description="rad; and its yaw this close")
     recent_travel: float = Field(1.0, ge=0, description="m of travel back along which nodes are recent")

@@ -212,7 +212,9 @@ backend:
     # graph"): a keyframe whose predicted pose is within merge_distance / merge_angle of an existing node
     # and whose local cloud registers on that node's submap (loop_closure verification) is attached to
     # the node; the odometry since the last node becomes (or is fused into) a node-to-node factor.
-    enabled: false
+    # On by default in slam.yaml with a budget of full_graph_nodes (docs/performance.md "Bounded memory").
+    enabled: false             # CARMEN: a real log whose radar-only SLAM does not converge (docs/carmen.md): attaching to its first-pass nodes would freeze their errors
+    full_graph_nodes: 1000
     # A node on the route (one every 0.2 m) is within 0.1 m along it of a revisiting keyframe; 0.3 m /
     # 0.3 rad more take the lateral and heading spread of a repeated drive (engineering choice).
     merge_distance: 0.3

@@ -145,6 +145,29 @@ backend:
     degenerate_ratio: 0.0
     weak_variance: 1.0
     min_degeneracy_ratio: 0.0
+  reduced_graph:
+    # Reduced pose graph (Johannsson, Kaess, Fallon, Leonard, ICRA 2013; docs/backend.md "Reduced pose
+    # graph"): a keyframe whose predicted pose is within merge_distance / merge_angle of an existing node
+    # and whose local cloud registers on that node's submap (loop_closure verification) is attached to
+    # the node; the odometry since the last node becomes (or is fused into) a node-to-node factor.
+    # slam.yaml turns it on with a budget of full_graph_nodes (docs/performance.md "Bounded memory").
+    enabled: false             # LIDAR: not measured on the CARMEN logs (the lidar profile stays the full graph)
+    full_graph_nodes: 1000
+    # A node on the route (one every 0.2 m) is within 0.1 m along it of a revisiting keyframe; 0.3 m /
+    # 0.3 rad more take the lateral and heading spread of a repeated drive (engineering choice).
+    merge_distance: 0.3
+    merge_angle: 0.3
+    # Nodes created within recent_travel m of the robot's path are the ones it just left: they take a
+    # keyframe only within half the keyframe spacing (keyframes.min_distance / min_rotation 0.2 m,
+    # 0.2 rad), so driving on new ground adds nodes while standing still or creeping does not.
+    recent_travel: 1.0
+    recent_merge_distance: 0.1
+    recent_merge_angle: 0.1
+    # Attach only where the graph already agrees with the scans (engineering choice, ~2 sigma of a
+    # registration): a larger correction is a loop still to close, so the keyframe becomes a node.
+    max_correction: 0.1
+    max_correction_angle: 0.05
+    fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
 frontend:
   merge:
     # Radar frames collected per merged scan, s: the thesis's pointcloud_to_laserscan scan_time 0.1 s.

@@ -53,7 +53,7 @@ def test_intel_prefix_run_beats_odometry(shared_data, tmp_path):
 
 CARMEN_RADAR_PROFILE = CONFIG_DIR / "slam_carmen_radar.yaml"
 # The keys configs/slam_carmen_radar.yaml changes from slam.yaml, each marked "CARMEN:" in the file.
-CARMEN_RADAR_KEYS = {"backend.keyframes.max_interval", "pipeline.pose_odometry.translation_variance",
+CARMEN_RADAR_KEYS = {"backend.keyframes.max_interval", "backend.reduced_graph.enabled", "pipeline.pose_odometry.translation_variance",
                      "pipeline.pose_odometry.rotation_variance", "pipeline.pose_odometry.rotation_per_metre",
                      "pipeline.pose_odometry.translation_per_radian"}
 

@@ -63,8 +63,8 @@ def _laps(laps: int, seed: int = 4) -> tuple[list[KeyframeInput], np.ndarray]:
 
 def _backend(reduced: bool) -> GraphBackend:
     cfg = load_backend_config()
-    cfg = cfg.model_copy(update={"reduced_graph": cfg.reduced_graph.model_copy(update={"enabled": reduced})})
-    return GraphBackend(cfg)
+    rg = cfg.reduced_graph.model_copy(update={"enabled": reduced, "full_graph_nodes": 0})   # from the first keyframe
+    return GraphBackend(cfg.model_copy(update={"reduced_graph": rg}))
 
 
 def _drive(backend: GraphBackend, items) -> list[tuple[int, int]]:
@@ -132,7 +132,7 @@ def test_budget_keeps_the_full_graph_until_it_is_full():
     adds nearly no node); a budget the run never reaches is the full graph itself."""
     items, truth = _laps(3, seed=6)
     budget = LAP + 20
-    full, small, big = GraphBackend(load_backend_config()), _budget_backend(budget), _budget_backend(10 * LAP)
+    full, small, big = _backend(False), _budget_backend(budget), _budget_backend(10 * LAP)
     for b in (full, small, big):
         b.set_scan_source(lambda key: items[key].keyframe.xy)
     nodes = []
@@ -200,9 +200,13 @@ def _room_bag(tmp_path):
 def _configs():
     from mmwave_slam.eval.slam_config import load_slam_config
 
-    base = load_slam_config()
-    reduced = dataclasses.replace(base, backend=base.backend.model_copy(update={
-        "reduced_graph": base.backend.reduced_graph.model_copy(update={"enabled": True})}))
+    loaded = load_slam_config()
+
+    def graph(**kw):
+        return dataclasses.replace(loaded, backend=loaded.backend.model_copy(update={
+            "reduced_graph": loaded.backend.reduced_graph.model_copy(update=kw)}))
+
+    base, reduced = graph(enabled=False), graph(enabled=True, full_graph_nodes=0)
     lag0 = dataclasses.replace(reduced, pipeline=reduced.pipeline.model_copy(update={"keyframe_lag": 0}))
     return {"full": base, "reduced": reduced, "lag0": lag0}
 
@@ -244,3 +248,16 @@ def test_reduced_graph_keeps_full_graph_accuracy_and_worker_bytes(tmp_path):
     assert red["map"]["f1"] > full["map"]["f1"] - 0.03
     for name in ("trajectory.tum", "graph.g2o", "trajectory_scans.tum", "map.pgm"):
         assert (tmp_path / "reduced" / name).read_bytes() == (tmp_path / "lag0" / name).read_bytes(), name
+
+
+def test_profiles_budget():
+    """slam.yaml: the reduced graph after a 1000-node full graph; the CARMEN radar and lidar profiles keep
+    the full graph (configs/*.yaml, docs/performance.md "Bounded memory")."""
+    from mmwave_slam.configs import CONFIG_DIR
+    from mmwave_slam.eval.slam_config import load_slam_config
+
+    rg = load_slam_config().backend.reduced_graph
+    assert rg.enabled and rg.full_graph_nodes == 1000
+    for name in ("slam_carmen_radar.yaml", "slam_lidar.yaml"):
+        other = load_slam_config(CONFIG_DIR / name).backend.reduced_graph
+        assert not other.enabled and other.full_graph_nodes == 1000
