@@ -11,14 +11,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Literal
+from typing import Callable
 
 import numpy as np
-from pydantic import Field, model_validator
 from scipy import ndimage
 
 from mmwave_slam.configs import CONFIG_DIR, ConfigError, read_yaml, resolve, validate
-from mmwave_slam.configs.robot import Strict
+from mmwave_slam.sim.world_spec import (Band, GeometryWorldSpec, ImageWorldSpec, MaterialSpec, TruthSpec,
+                                        WorldSpecBase, check_band)
 from mmwave_slam.sim.raycast import (RayHits, cast_ray_groups, cast_rays, cull_segments, grid_edges,
                                      point_segment_distance, rasterize_segments)
 
@@ -33,116 +33,6 @@ _MIN_RAYS_PER_ORIGIN = 32
 # Origins cast together by the azimuth-sorted kernel at most: keeps its (origin, segment) table within
 # _MAX_PAIRS and its float keys (origin * 16 + azimuth) far more precise than its 1e-9 rad padding.
 _MAX_GROUPS = 1024
-
-Band = tuple[float, float]
-XY = tuple[float, float]
-
-
-# --- file schema ---------------------------------------------------------------------------------
-
-def _check_band(band: Band) -> Band:
-    if band[0] >= band[1]:
-        raise ValueError(f"z band lower bound {band[0]} must be below upper bound {band[1]}")
-    return band
-
-
-class MaterialSpec(Strict):
-    radar_reflectivity: float = Field(ge=0, le=1, description="scales radar detection probability")
-    radar_specular: float = Field(ge=0, le=1, description="0 diffuse .. 1 mirror-like")
-    lidar_visible: bool
-
-
-class WallSpec(Strict):
-    points: list[XY] = Field(min_length=2, description="polyline vertices, map frame, m")
-    material: str
-    z: Band = Field((0.0, 2.5), description="m; default 2.5 m: a usual indoor ceiling height")
-    closed: bool = False
-
-    @model_validator(mode="after")
-    def _band(self) -> "WallSpec":
-        _check_band(self.z)
-        return self
-
-
-class ObstacleSpec(Strict):
-    polygon: list[XY] = Field(min_length=3, description="outline vertices, map frame, m")
-    material: str
-    z: Band = Field(description="m, e.g. [0.70, 0.75] for a table top")
-
-    @model_validator(mode="after")
-    def _band(self) -> "ObstacleSpec":
-        _check_band(self.z)
-        return self
-
-
-class PersonSpec(Strict):
-    path: list[XY] = Field(min_length=2, description="m")
-    speed: float = Field(1.2, gt=0, description="m/s; default 1.2 m/s: usual indoor walking speed")
-    radius: float = Field(0.25, gt=0, description="m; default 0.25 m: half a shoulder width")
-    loop: bool = True
-
-
-class TruthSpec(Strict):
-    """How the true map and clearances are computed."""
-
-    resolution: float = Field(0.05, gt=0, description="m per cell; 0.05 as the thesis gmapping maps")
-    z_band: Band = Field((0.0, 2.0), description="m; surfaces in this band count as occupied")
-    padding: float = Field(0.5, ge=0, description="m of free border around the world bounds")
-    robot_height: float = Field(1.0, gt=0, description="m; walls below it collide (thesis robot + radar mast)")
-
-
-class _Common(Strict):
-    name: str | None = None
-    description: str = ""
-    materials: dict[str, MaterialSpec] = {}
-    routes: dict[str, list[XY]] = {}
-    people: list[PersonSpec] = []
-    truth: TruthSpec = TruthSpec()
-    ceiling: float | None = Field(None, gt=0, description="m above the floor; None: open above (no returns)")
-
-    @model_validator(mode="after")
-    def _routes_long_enough(self) -> "_Common":
-        for key, pts in self.routes.items():
-            if len(pts) < 2:
-                raise ValueError(f"route '{key}' needs at least 2 waypoints, got {len(pts)}")
-        return self
-
-
-class GeometryWorldSpec(_Common):
-    """A world drawn as wall polylines and obstacle polygons."""
-
-    name: str
-    walls: list[WallSpec] = []
-    obstacles: list[ObstacleSpec] = []
-    start: tuple[float, float, float] = Field(description="x m, y m, yaw rad")
-
-    @model_validator(mode="after")
-    def _has_geometry(self) -> "GeometryWorldSpec":
-        if not self.walls and not self.obstacles:
-            raise ValueError("a world needs at least one wall or obstacle")
-        return self
-
-
-class ImageWorldSpec(_Common):
-    """A ROS map_server map (image + resolution/origin/thresholds) used as a world."""
-
-    image: str
-    resolution: float = Field(gt=0, description="m per pixel")
-    origin: tuple[float, float, float] = Field(description="pose of the lower-left pixel: x m, y m, yaw rad")
-    negate: Literal[0, 1] = 0
-    occupied_thresh: float = Field(0.65, ge=0, le=1)
-    free_thresh: float = Field(0.196, ge=0, le=1)
-    mode: Literal["trinary", "scale"] = "trinary"
-    material: str = "concrete"
-    z: Band = Field((0.0, 2.5), description="m; default 2.5 m: a usual indoor ceiling height")
-    start: tuple[float, float, float] | None = Field(None, description="default: the most open free cell")
-
-    @model_validator(mode="after")
-    def _checks(self) -> "ImageWorldSpec":
-        _check_band(self.z)
-        if self.origin[2] != 0.0:
-            raise ValueError("rotated map origins (origin yaw != 0) are not supported")
-        return self
 
 
 # --- runtime types -------------------------------------------------------------------------------
@@ -264,7 +154,7 @@ class World:
         and the map-frame corner (x0,y0) m of cell (0,0); cell (i,j) centre = origin + ((j+.5)res, (i+.5)res).
         Defaults come from the world's ``truth`` settings."""
         res = self.truth.resolution if resolution is None else resolution
-        band = self.truth.z_band if z_band is None else _check_band(tuple(z_band))
+        band = self.truth.z_band if z_band is None else check_band(tuple(z_band))
         shape, origin = self.grid_frame(res, padding)
         sel = (self.z_band[:, 0] <= band[1]) & (self.z_band[:, 1] >= band[0])
         return rasterize_segments(self.segments[sel], origin, res, shape), origin
@@ -284,7 +174,7 @@ class World:
         """(N,) distance (m) from each map-frame point (N,2) to the nearest segment whose z band touches
         ``z_band`` (default 0..truth.robot_height): what the robot body could collide with."""
         xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        band = (0.0, self.truth.robot_height) if z_band is None else _check_band(tuple(z_band))
+        band = (0.0, self.truth.robot_height) if z_band is None else check_band(tuple(z_band))
         sel = (self.z_band[:, 0] <= band[1]) & (self.z_band[:, 1] >= band[0])
         segs = self.segments[sel]
         out = np.full(len(xy), np.inf)
@@ -339,7 +229,7 @@ def load_world(name_or_path: str | Path) -> World:
     return _geometry_world(spec, path)
 
 
-def _material_table(spec: _Common, path: Path) -> tuple[list[Material], dict[str, int]]:
+def _material_table(spec: WorldSpecBase, path: Path) -> tuple[list[Material], dict[str, int]]:
     raw = read_yaml(MATERIALS_FILE)
     table = {k: validate(MaterialSpec, v, f"{MATERIALS_FILE}: {k}") for k, v in raw.items()}
     table.update(spec.materials)
@@ -354,7 +244,7 @@ def _material_of(name: str, index: dict[str, int], path: Path, key: str) -> int:
     return index[name]
 
 
-def _finish(spec: _Common, path: Path, segs: list[np.ndarray], bands: list[np.ndarray],
+def _finish(spec: WorldSpecBase, path: Path, segs: list[np.ndarray], bands: list[np.ndarray],
             mats: list[np.ndarray], materials: list[Material], start: np.ndarray, name: str) -> World:
     segments = np.vstack(segs) if segs else np.zeros((0, 4))
     length = np.hypot(segments[:, 2] - segments[:, 0], segments[:, 3] - segments[:, 1])
