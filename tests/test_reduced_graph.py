@@ -197,6 +197,11 @@ def _room_bag(tmp_path):
     return bag
 
 
+@pytest.fixture(scope="module")
+def room_bag(tmp_path_factory):
+    return _room_bag(tmp_path_factory.mktemp("room"))
+
+
 def _configs():
     from mmwave_slam.eval.slam_config import load_slam_config
 
@@ -208,19 +213,19 @@ def _configs():
 
     base, reduced = graph(enabled=False), graph(enabled=True, full_graph_nodes=0)
     lag0 = dataclasses.replace(reduced, pipeline=reduced.pipeline.model_copy(update={"keyframe_lag": 0}))
-    return {"full": base, "reduced": reduced, "lag0": lag0}
+    return {"full": base, "reduced": reduced, "lag0": lag0, "budget": graph(enabled=True, full_graph_nodes=60)}
 
 
 def _rows(path) -> list[str]:
     return [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
 
 
-def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path):
+def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path, room_bag):
     """With the reduced graph the room run writes every output of the contract: a pose per keyframe
     and per scan, graph.g2o with the nodes only; accurate (the full graph measured 0.025 m)."""
     from mmwave_slam.eval.run import run_log
 
-    red = run_log(_room_bag(tmp_path), tmp_path / "reduced", config=_configs()["reduced"], progress=False)
+    red = run_log(room_bag, tmp_path / "reduced", config=_configs()["reduced"], progress=False)
     assert red["keyframes"] > 120
     assert red["graph"]["nodes"] < 0.8 * red["keyframes"]                  # measured 83 of 134
     assert red["graph"]["reduced_graph"]["attached"] == red["keyframes"] - red["graph"]["nodes"]
@@ -232,13 +237,28 @@ def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path):
     assert red["map"]["f1"] > 0.37                                          # measured 0.391 (full graph 0.384)
 
 
-def test_reduced_graph_keeps_full_graph_accuracy_and_worker_bytes(tmp_path):
+def test_pipeline_budget_switch_on_the_room(tmp_path, room_bag):
+    """full_graph_nodes 60: the full graph for the first 60 keyframes (~1.3 laps), then the reduced graph
+    takes over; every output of the contract still has a pose per keyframe."""
+    from mmwave_slam.eval.run import run_log
+
+    bud = run_log(room_bag, tmp_path / "budget", config=_configs()["budget"], progress=False)
+    outcomes = bud["graph"]["reduced_graph"]
+    assert outcomes["adopted"] == 60 and outcomes["attached"] > 20, outcomes
+    assert bud["keyframes"] > 120 and 60 < bud["graph"]["nodes"] < bud["keyframes"]
+    assert len(_rows(tmp_path / "budget" / "trajectory.tum")) == bud["keyframes"]
+    # measured 0.048 m (budget 45 = one lap: 0.030 as from the first keyframe; 90: 0.043; full graph 0.025):
+    # a switch in the middle of a revisit costs accuracy here (docs/backend.md "Reduced pose graph")
+    assert bud["accuracy"]["slam_keyframes"]["ate_rmse_m"] < 0.06
+
+
+def test_reduced_graph_keeps_full_graph_accuracy_and_worker_bytes(tmp_path, room_bag):
     """The room run with the full graph, the reduced graph (lag 1) and the reduced graph at lag 0:
     accuracy kept, and the worker writes the same bytes as the synchronous run."""
     from mmwave_slam.eval.run import run_log
 
-    bag = _room_bag(tmp_path)
-    m = {name: run_log(bag, tmp_path / name, config=cfg, progress=False) for name, cfg in _configs().items()}
+    m = {name: run_log(room_bag, tmp_path / name, config=cfg, progress=False) for name, cfg in _configs().items()
+         if name != "budget"}
     full, red = m["full"], m["reduced"]
     assert red["keyframes"] == full["keyframes"] and full["graph"]["nodes"] == full["keyframes"]
     assert full["graph"]["reduced_graph"] is None
