@@ -65,28 +65,44 @@ def _residuals(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: 
 def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, iterations: int,
                   cfg: LoopClosureConfig) -> np.ndarray:
     """``iterations`` damped, Geman-McClure weighted point-to-line Gauss-Newton steps from every
-    pose (S, 3) at once; a pose stops when its step is below ``cfg.convergence`` or it has < 3 line partners."""
+    pose (S, 3) at once; a pose stops when its step is below ``cfg.convergence`` or it has < 3 line partners.
+
+    Per step one KD-tree query for the points of all active poses; the normal equations are summed
+    per pose over the line partners only (``np.bincount`` by pose), so the cost is the query plus a
+    fixed number of array operations, whatever the number of starts."""
     poses = np.array(poses, dtype=np.float64).reshape(-1, 3)
-    damping = np.diag(cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64))
-    s2 = cfg.point_sigma ** 2
-    active = np.ones(len(poses), dtype=bool)
+    damping = cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64)
+    s2, n_pts, m = cfg.point_sigma ** 2, len(source_xy), len(target.xy)
+    active = np.arange(len(poses))
     for _ in range(iterations):
-        if not active.any():
+        if len(active) == 0:
             break
-        world, _, line, resid, _, _, n = _residuals(source_xy, target, poses[active], cfg.max_correspondence)
-        lever = world - poses[active, None, :2]
-        jac = np.stack([n[..., 0], n[..., 1], -n[..., 0] * lever[..., 1] + n[..., 1] * lever[..., 0]], axis=-1)
-        w = np.where(line, (s2 / (s2 + resid ** 2)) ** 2, 0.0)
-        ok = line.sum(axis=1) >= 3
-        hess = np.einsum("sni,sn,snj->sij", jac, w, jac) + damping[None] * w.sum(axis=1)[:, None, None]
+        p, s = poses[active], len(active)
+        world = _transform(source_xy, p).reshape(-1, 2)
+        _, idx = target.tree.query(world, distance_upper_bound=cfg.max_correspondence)
+        sel = np.flatnonzero(idx < m)
+        sel = sel[target.on_line[idx[sel]]]               # points with a partner on a line
+        j, which = idx[sel], sel // n_pts
+        pts, nx, ny = world[sel], target.normals[j, 0], target.normals[j, 1]
+        resid = nx * (pts[:, 0] - target.xy[j, 0]) + ny * (pts[:, 1] - target.xy[j, 1])
+        jyaw = -nx * (pts[:, 1] - p[which, 1]) + ny * (pts[:, 0] - p[which, 0])
+        w = (s2 / (s2 + resid ** 2)) ** 2
+        jac = (nx, ny, jyaw)
+        sums = np.bincount(np.repeat(which[None], 11, axis=0).ravel() + np.repeat(np.arange(11) * s, len(sel)),
+                           np.concatenate([w * a * b for a, b in ((nx, nx), (nx, ny), (nx, jyaw), (ny, ny),
+                                                                  (ny, jyaw), (jyaw, jyaw))]
+                                          + [w * a * resid for a in jac] + [w, np.ones_like(w)]),
+                           11 * s).astype(np.float64, copy=False).reshape(11, s)   # (int64 when empty)
+        hess = sums[[0, 1, 2, 1, 3, 4, 2, 4, 5]].T.reshape(s, 3, 3)
+        hess[:, [0, 1, 2], [0, 1, 2]] += damping[None] * sums[9][:, None]
+        ok = sums[10] >= 3
         hess[~ok] = np.eye(3)
-        step = -np.linalg.solve(hess, np.einsum("sni,sn->si", jac, w * resid)[..., None])[..., 0]
+        step = -np.linalg.solve(hess, sums[6:9].T[..., None])[..., 0]
         step[~ok] = 0.0
-        moved = poses[active] + step
+        moved = p + step
         moved[:, 2] = wrap_angle(moved[:, 2])
         poses[active] = moved
-        still = ok & (np.linalg.norm(step, axis=1) >= cfg.convergence)
-        active[np.flatnonzero(active)[~still]] = False
+        active = active[ok & (np.linalg.norm(step, axis=1) >= cfg.convergence)]
     return poses
 
 
