@@ -158,6 +158,8 @@ class LoopClosureConfig(Strict):
     target_cache: int = Field(128, ge=1, description="candidate submaps kept prepared for registration")
     coarse_iterations: int = Field(4, ge=1, description="ICP steps from every start before refining the best")
     refine_starts: int = Field(2, ge=0, description="starts besides the first refined to max_iterations")
+    refine_ratio: float | None = Field(6.0, ge=1, description="only starts whose coarse score is at most this "
+                                       "times the best coarse score are refined (null: no limit)")
     convergence: float = Field(1e-4, gt=0, description="a start stops when its step (norm of dx m, dy m, "
                                "dyaw rad) is below this, as frontend.icp.convergence")
     degenerate_ratio: float = Field(0.0, ge=0, le=1, description="position information ratio below which the weak direction is inflated")

@@ -36,7 +36,6 @@ from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.loop_verify import _Target, join_clouds, verify
 from mmwave_slam.backend.place_recognition import PlaceDatabase
 from mmwave_slam.backend.scan_view import ScanFans
-from mmwave_slam.frontend.icp import compose
 
 #: Outcomes of a candidate.
 REASONS = ("accepted", "too_few_points", "low_overlap", "poor_fitness", "high_rmse", "ambiguous", "degenerate",
@@ -291,12 +290,14 @@ class LoopCloser:
         return chosen
 
     def _guesses(self, guess: np.ndarray) -> np.ndarray:
+        """The verification starts (S, 3) around ``guess`` (query pose in the match's frame): moved by
+        each of ``shift_guesses`` m along its own x, turned by each of ``yaw_guesses`` rad (yaw-major)."""
         cfg = self.config
-        out = [compose(guess, (shift, 0.0, 0.0)) + np.array([0.0, 0.0, dyaw])
-               for dyaw in cfg.yaw_guesses for shift in cfg.shift_guesses]
-        out = np.array(out)
-        out[:, 2] = wrap_angle(out[:, 2])
-        return out
+        shift = np.tile(np.asarray(cfg.shift_guesses, dtype=np.float64), len(cfg.yaw_guesses))
+        dyaw = np.repeat(np.asarray(cfg.yaw_guesses, dtype=np.float64), len(cfg.shift_guesses))
+        x, y, yaw = (float(v) for v in guess)
+        return np.column_stack([x + np.cos(yaw) * shift, y + np.sin(yaw) * shift,
+                                wrap_angle(wrap_angle(yaw) + dyaw)])
 
     def _try(self, key: int, match: int, guess: np.ndarray, source: str, query_xy: np.ndarray,
              eligible: np.ndarray | None = None) -> LoopRecord:

@@ -135,8 +135,9 @@ def register(source_xy: np.ndarray, target: _Target, guess, cfg: LoopClosureConf
 def register_starts(source_xy: np.ndarray, target: _Target, guesses: np.ndarray, cfg: LoopClosureConfig
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Coarse-to-fine registration from several starts (S, 3): ``coarse_iterations`` steps from
-    every start, then the first start and the ``refine_starts`` best scoring others continue to
-    ``max_iterations``. Returns poses (S, 3), fitness, rmse (m), score (m^2) per start (the
+    every start, then the first start and the ``refine_starts`` best scoring others (those within
+    ``refine_ratio`` x the best coarse score) continue to ``max_iterations``. Returns poses (S, 3),
+    fitness, rmse (m), score (m^2) per start (the
     unrefined starts keep their coarse result)."""
     guesses = np.asarray(guesses, dtype=np.float64).reshape(-1, 3)
     coarse = min(cfg.coarse_iterations, cfg.max_iterations)
@@ -145,6 +146,8 @@ def register_starts(source_xy: np.ndarray, target: _Target, guesses: np.ndarray,
     rest = cfg.max_iterations - coarse
     if rest > 0:
         others = 1 + np.argsort(score[1:], kind="stable")[: cfg.refine_starts]
+        if cfg.refine_ratio is not None:       # a start this far behind is no competing solution
+            others = others[score[others] <= cfg.refine_ratio * score.min()]
         fine = np.concatenate([[0], others]).astype(int)
         poses[fine] = _gauss_newton(source_xy, target, poses[fine], rest, cfg)
         fitness[fine], rmse[fine], score[fine] = _scores(source_xy, target, poses[fine], cfg.max_correspondence)

@@ -82,7 +82,10 @@ class PlaceDatabase:
         self.rings, self.sectors, self.max_radius = rings, sectors, max_radius
         self._keys: list[int] = []
         self._desc: list[np.ndarray] = []
-        self._ring: list[np.ndarray] = []
+        # keys and ring keys as arrays, valid in the first len(self) rows (grown by doubling: a query
+        # reads them without converting a list that grows with the run)
+        self._key_rows = np.zeros(16, dtype=np.int64)
+        self._ring = np.zeros((16, rings))
 
     def __len__(self) -> int:
         return len(self._keys)
@@ -97,7 +100,11 @@ class PlaceDatabase:
         desc = np.log1p(counts.astype(np.float64))
         self._keys.append(int(key))
         self._desc.append(counts.astype(np.uint16 if counts.max(initial=0) < 2**16 else np.uint32))
-        self._ring.append(ring_key(desc))
+        n = len(self._keys) - 1
+        if n == len(self._ring):
+            self._ring = np.concatenate([self._ring, np.zeros_like(self._ring)])
+            self._key_rows = np.concatenate([self._key_rows, np.zeros_like(self._key_rows)])
+        self._ring[n], self._key_rows[n] = ring_key(desc), key
         return desc
 
     def query(self, xy: np.ndarray, allowed=None, prefilter: int = 10, max_distance: float = 1.0,
@@ -109,13 +116,13 @@ class PlaceDatabase:
         """
         if not self._keys:
             return []
-        keys = np.asarray(self._keys)
+        keys = self._key_rows[: len(self._keys)]
         mask = np.ones(len(keys), dtype=bool) if allowed is None else np.asarray(allowed(keys), dtype=bool)
         if not mask.any():
             return []
         desc = self.describe(xy)
         cand = np.flatnonzero(mask)
-        ring_dist = np.linalg.norm(np.asarray(self._ring)[cand] - ring_key(desc), axis=1)
+        ring_dist = np.linalg.norm(self._ring[cand] - ring_key(desc), axis=1)
         cand = cand[np.argsort(ring_dist, kind="stable")[:prefilter]]
         entries = np.log1p(np.stack([self._desc[i] for i in cand]).astype(np.float64))
         dist, shift = shifted_distance(desc, entries)

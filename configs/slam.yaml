@@ -186,6 +186,12 @@ backend:
     # refine_starts best others continue to max_iterations (all starts in one vectorized KD query).
     coarse_iterations: 4
     refine_starts: 2
+    # ...of those, only the starts whose coarse score is <= refine_ratio x the best coarse score (null: all).
+    # Measured on the 114 + 114 + 65 verifications of the 200 s corridor (seeds 1, 2) and the Intel 600 s
+    # prefix: a distinct start that ends as good as the chosen one (what makes a match "ambiguous") had
+    # at most 3.6 x the best coarse score, so 6 leaves a margin; same verdicts, 21 % fewer KD-tree
+    # queries on Intel, none fewer on the corridor (docs/performance.md "Keyframe side, session 3").
+    refine_ratio: 6.0
     # A start stops when its step is below this (kiss-icp's default, as frontend.icp.convergence). 1e-5
     # ran most refined starts to max_iterations; 1e-4 gives the same 114 verdicts on the 200 s corridor
     # with accepted poses within 3.3 mm and ~18 % less verification CPU (docs/performance.md).
