@@ -237,3 +237,73 @@ def test_local_cloud_matches_per_keyframe_transform_and_reads_each_stored_scan_o
     closer.stored_xy = None                           # keyframe 0 left the LRU: no store -> clear error
     with pytest.raises(KeyError):
         closer.keyframe_xy(0)
+
+
+def _room(rng):
+    """An L-shaped room's walls (m) with 1 cm noise: constrained in x, y and yaw."""
+    t = np.arange(0.0, 4.0, 0.05)
+    walls = np.concatenate([np.column_stack([t, np.zeros_like(t)]), np.column_stack([np.zeros_like(t), t]),
+                            np.column_stack([t, np.full_like(t, 2.5)]), np.column_stack([np.full_like(t, 4.0), t])])
+    return walls + rng.normal(0.0, 0.01, walls.shape)
+
+
+def test_gauss_newton_batched_starts_equal_single_starts():
+    """Summing the normal equations per start (bincount over all starts' points) gives each start
+    the result it gets alone, to rounding, also when some starts stop early (converged / no partners)."""
+    from mmwave_slam.backend.loop_verify import _gauss_newton, _Target
+    rng = np.random.default_rng(5)
+    walls = _room(rng)
+    cfg = LoopClosureConfig()
+    target = _Target.build(walls, cfg)
+    source = walls[::3] @ np.array([[np.cos(0.1), np.sin(0.1)], [-np.sin(0.1), np.cos(0.1)]]) + [0.2, -0.1]
+    starts = np.array([[0.0, 0.0, 0.0], [-0.2, 0.1, -0.1], [0.3, 0.3, 0.2], [40.0, 40.0, 0.0], [-0.1, 0.05, -0.05]])
+    batched = _gauss_newton(source, target, starts, cfg.max_iterations, cfg)
+    single = np.array([_gauss_newton(source, target, s[None], cfg.max_iterations, cfg)[0] for s in starts])
+    np.testing.assert_allclose(batched, single, atol=1e-12)
+    np.testing.assert_array_equal(batched[3], starts[3])                # no partners: stays at its start
+    aligned = (source - [0.2, -0.1]) @ np.array([[np.cos(0.1), -np.sin(0.1)], [np.sin(0.1), np.cos(0.1)]])
+    assert np.abs(aligned - walls[::3]).max() < 1e-9                    # the test's inverse is right
+    c, s = np.cos(batched[0, 2]), np.sin(batched[0, 2])
+    moved = source @ np.array([[c, s], [-s, c]]) + batched[0, :2]
+    assert np.median(np.linalg.norm(moved - walls[::3], axis=1)) < 0.02  # start 0 registered
+
+
+def test_refine_ratio_skips_only_hopeless_starts():
+    """A start whose coarse score is more than ``refine_ratio`` x the best is not refined (keeps its
+    coarse result); with ``refine_ratio: null`` it is, and the close starts' results do not change."""
+    from mmwave_slam.backend.loop_verify import _Target, register_starts
+    rng = np.random.default_rng(6)
+    walls = _room(rng)
+    cfg = LoopClosureConfig(coarse_iterations=1, max_iterations=10, refine_starts=2)
+    target = _Target.build(walls, cfg)
+    source = walls[::3] + [0.05, 0.0]
+    starts = np.array([[0.0, 0.0, 0.0], [-0.03, 0.02, 0.01], [1.3, -1.1, 0.5]])   # the last is far off
+    kept = register_starts(source, target, starts, cfg)
+    allr = register_starts(source, target, starts, cfg.model_copy(update={"refine_ratio": None}))
+    coarse = register_starts(source, target, starts, cfg.model_copy(update={"max_iterations": 1}))
+    assert kept[3][2] > cfg.refine_ratio * kept[3][:2].min()          # the far start is hopeless...
+    np.testing.assert_array_equal(kept[0][2], coarse[0][2])             # ...so it keeps its coarse pose
+    assert not np.array_equal(allr[0][2], coarse[0][2])                 # (refined without the ratio)
+    np.testing.assert_array_equal(kept[0][:2], allr[0][:2])             # the close starts: the same
+
+
+def test_place_database_grows_past_its_first_block():
+    """Ring keys kept in a doubling array: a query over many entries returns what brute force does."""
+    from mmwave_slam.backend.place_recognition import ring_key, scan_context
+    rng = np.random.default_rng(7)
+    db = PlaceDatabase(12, 36, 6.0)
+    clouds = [rng.uniform(-5, 5, (rng.integers(50, 200), 2)) for _ in range(70)]
+    for k, xy in enumerate(clouds):
+        db.add(100 + k, xy)
+    assert len(db) == 70
+    query = clouds[41] + rng.normal(0, 0.01, clouds[41].shape)
+    allowed = lambda keys: keys % 2 == 1                               # odd keys only
+    found = db.query(query, allowed=allowed, prefilter=70, max_distance=1.0, limit=70)
+    keys = [100 + k for k in range(70) if (100 + k) % 2 == 1]
+    ring = np.array([ring_key(scan_context(clouds[k - 100], 12, 36, 6.0)) for k in keys])
+    assert {m.key for m in found} == set(keys)
+    assert found[0].key == 141 and found[0].distance < 0.1
+    by_ring = db.query(query, allowed=allowed, prefilter=5, max_distance=1.0, limit=70)
+    nearest = np.array(keys)[np.argsort(np.linalg.norm(ring - ring_key(scan_context(query, 12, 36, 6.0)), axis=1),
+                                        kind="stable")[:5]]
+    assert {m.key for m in by_ring} == set(nearest.tolist())
