@@ -46,13 +46,23 @@ def _transform(source_xy: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return np.stack([x * c - y * s + poses[:, :1], x * s + y * c + poses[:, 1:2]], axis=-1)
 
 
-def _residuals(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float):
-    """For each pose (S, 3): scan points in the target frame (S, N, 2), partner index, on-line mask,
-    point-to-line residual (0 off lines), per-point error (line residual, else point distance,
-    capped at the gate), found mask, partner normals (S, N, 2); one KD-tree query for all poses."""
+def _query(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest target point of every scan point at each pose (S, 3): distance (S, N; inf beyond
+    ``gate``) and index (S, N; ``len(target.xy)`` beyond it), one KD-tree query for all poses."""
     world = _transform(source_xy, poses)
     dist, idx = target.tree.query(world.reshape(-1, 2), distance_upper_bound=gate)
-    dist, idx = dist.reshape(world.shape[:2]), idx.reshape(world.shape[:2])
+    return dist.reshape(world.shape[:2]), idx.reshape(world.shape[:2])
+
+
+def _residuals(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float,
+               query: tuple[np.ndarray, np.ndarray] | None = None):
+    """For each pose (S, 3): scan points in the target frame (S, N, 2), partner index, on-line mask,
+    point-to-line residual (0 off lines), per-point error (line residual, else point distance,
+    capped at the gate), found mask, partner normals (S, N, 2); ``query``: :func:`_query` at these
+    poses when already made."""
+    world = _transform(source_xy, poses)
+    dist, idx = _query(source_xy, target, poses, gate) if query is None else query
     found = np.isfinite(dist)
     safe = np.minimum(idx, len(target.xy) - 1)
     line = found & target.on_line[safe]
@@ -62,14 +72,21 @@ def _residuals(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: 
     return world, safe, line, resid, np.minimum(err, gate), found, normals
 
 
+# Column pairs of (J_x, J_y, J_yaw, residual, 1) whose products the Gauss-Newton step sums per start:
+# the 6 distinct Hessian entries, the 3 gradient entries, the weight sum (damping) and the partner count.
+_TERM_A = np.array([0, 0, 0, 1, 1, 2, 0, 1, 2, 4, 4])
+_TERM_B = np.array([0, 1, 2, 1, 2, 2, 3, 3, 3, 4, 4])
+
+
 def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, iterations: int,
-                  cfg: LoopClosureConfig) -> np.ndarray:
+                  cfg: LoopClosureConfig, first: np.ndarray | None = None) -> np.ndarray:
     """``iterations`` damped, Geman-McClure weighted point-to-line Gauss-Newton steps from every
     pose (S, 3) at once; a pose stops when its step is below ``cfg.convergence`` or it has < 3 line partners.
 
     Per step one KD-tree query for the points of all active poses; the normal equations are summed
-    per pose over the line partners only (``np.bincount`` by pose), so the cost is the query plus a
-    fixed number of array operations, whatever the number of starts."""
+    per pose over the line partners only (one (starts x partners) @ (partners x 11) product), so the
+    cost is the query plus a fixed number of array operations, whatever the number of starts.
+    ``first``: the partner indices (S, N) of :func:`_query` at ``poses`` when already made."""
     poses = np.array(poses, dtype=np.float64).reshape(-1, 3)
     damping = cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64)
     s2, n_pts, m = cfg.point_sigma ** 2, len(source_xy), len(target.xy)
@@ -79,20 +96,23 @@ def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, ite
             break
         p, s = poses[active], len(active)
         world = _transform(source_xy, p).reshape(-1, 2)
-        _, idx = target.tree.query(world, distance_upper_bound=cfg.max_correspondence)
+        if first is not None:                             # the query at the given poses (all active)
+            idx, first = first.reshape(-1), None
+        else:
+            _, idx = target.tree.query(world, distance_upper_bound=cfg.max_correspondence)
         sel = np.flatnonzero(idx < m)
         sel = sel[target.on_line[idx[sel]]]               # points with a partner on a line
         j, which = idx[sel], sel // n_pts
-        pts, nx, ny = world[sel], target.normals[j, 0], target.normals[j, 1]
-        resid = nx * (pts[:, 0] - target.xy[j, 0]) + ny * (pts[:, 1] - target.xy[j, 1])
-        jyaw = -nx * (pts[:, 1] - p[which, 1]) + ny * (pts[:, 0] - p[which, 0])
-        w = (s2 / (s2 + resid ** 2)) ** 2
-        jac = (nx, ny, jyaw)
-        sums = np.bincount(np.repeat(which[None], 11, axis=0).ravel() + np.repeat(np.arange(11) * s, len(sel)),
-                           np.concatenate([w * a * b for a, b in ((nx, nx), (nx, ny), (nx, jyaw), (ny, ny),
-                                                                  (ny, jyaw), (jyaw, jyaw))]
-                                          + [w * a * resid for a in jac] + [w, np.ones_like(w)]),
-                           11 * s).astype(np.float64, copy=False).reshape(11, s)   # (int64 when empty)
+        pts, nrm = world[sel], target.normals[j]
+        lever = pts - p[which, :2]
+        cols = np.empty((len(sel), 5))                     # jacobian (x, y, yaw), residual, 1
+        cols[:, :2] = nrm
+        cols[:, 2] = nrm[:, 1] * lever[:, 0] - nrm[:, 0] * lever[:, 1]
+        cols[:, 3] = (nrm * (pts - target.xy[j])).sum(axis=1)
+        cols[:, 4] = 1.0
+        terms = cols[:, _TERM_A] * cols[:, _TERM_B]       # J_a J_b (6), J_a r (3), 1, 1 per point
+        terms[:, :10] *= ((s2 / (s2 + cols[:, 3] ** 2)) ** 2)[:, None]   # Geman-McClure weights
+        sums = ((which == np.arange(s)[:, None]) @ terms).T   # (11, s): summed per start
         hess = sums[[0, 1, 2, 1, 3, 4, 2, 4, 5]].T.reshape(s, 3, 3)
         hess[:, [0, 1, 2], [0, 1, 2]] += damping[None] * sums[9][:, None]
         ok = sums[10] >= 3
@@ -106,11 +126,11 @@ def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, ite
     return poses
 
 
-def _scores(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _scores(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float,
+            query: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per pose (S, 3): fitness (share of points with a partner within ``gate``), RMSE (m) of their
-    errors, score (truncated mean squared error, m^2)."""
-    _, _, _, _, err, found, _ = _residuals(source_xy, target, poses, gate)
+    errors, score (truncated mean squared error, m^2); ``query`` as for :func:`_residuals`."""
+    _, _, _, _, err, found, _ = _residuals(source_xy, target, poses, gate, query)
     if err.shape[1] == 0:
         return np.zeros(len(poses)), np.full(len(poses), np.nan), np.full(len(poses), gate ** 2)
     n = found.sum(axis=1)
@@ -137,28 +157,38 @@ def register_starts(source_xy: np.ndarray, target: _Target, guesses: np.ndarray,
     """Coarse-to-fine registration from several starts (S, 3): ``coarse_iterations`` steps from
     every start, then the first start and the ``refine_starts`` best scoring others (those within
     ``refine_ratio`` x the best coarse score) continue to ``max_iterations``. Returns poses (S, 3),
-    fitness, rmse (m), score (m^2) per start (the
-    unrefined starts keep their coarse result)."""
+    fitness, rmse (m), score (m^2) per start (the unrefined starts keep their coarse result)."""
+    return _register_starts(source_xy, target, guesses, cfg)[:4]
+
+
+def _register_starts(source_xy: np.ndarray, target: _Target, guesses: np.ndarray, cfg: LoopClosureConfig):
+    """:func:`register_starts` + the :func:`_query` (distances, indices; S x N each) at the returned
+    poses. Each query serves twice: the scores of the coarse poses and the first fine step from
+    them, the scores of the final poses and the covariance of the chosen one."""
     guesses = np.asarray(guesses, dtype=np.float64).reshape(-1, 3)
-    coarse = min(cfg.coarse_iterations, cfg.max_iterations)
+    coarse, gate = min(cfg.coarse_iterations, cfg.max_iterations), cfg.max_correspondence
     poses = _gauss_newton(source_xy, target, guesses, coarse, cfg)
-    fitness, rmse, score = _scores(source_xy, target, poses, cfg.max_correspondence)
+    dist, idx = _query(source_xy, target, poses, gate)
+    fitness, rmse, score = _scores(source_xy, target, poses, gate, (dist, idx))
     rest = cfg.max_iterations - coarse
     if rest > 0:
         others = 1 + np.argsort(score[1:], kind="stable")[: cfg.refine_starts]
         if cfg.refine_ratio is not None:       # a start this far behind is no competing solution
             others = others[score[others] <= cfg.refine_ratio * score.min()]
         fine = np.concatenate([[0], others]).astype(int)
-        poses[fine] = _gauss_newton(source_xy, target, poses[fine], rest, cfg)
-        fitness[fine], rmse[fine], score[fine] = _scores(source_xy, target, poses[fine], cfg.max_correspondence)
-    return poses, fitness, rmse, score
+        poses[fine] = _gauss_newton(source_xy, target, poses[fine], rest, cfg, first=idx[fine])
+        dist[fine], idx[fine] = query = _query(source_xy, target, poses[fine], gate)
+        fitness[fine], rmse[fine], score[fine] = _scores(source_xy, target, poses[fine], gate, query)
+    return poses, fitness, rmse, score, (dist, idx)
 
 
-def covariance(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cfg: LoopClosureConfig
-               ) -> np.ndarray:
+def covariance(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cfg: LoopClosureConfig,
+               query: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Covariance (target frame, m^2 / rad^2) of the registered pose from the point-to-line Hessian
-    of its correspondences (:func:`~mmwave_slam.frontend.icp.point_to_line_covariance`) + ``sigma_floor``."""
-    world, idx, line, _, _, _, _ = _residuals(source_xy, target, np.asarray(pose)[None], cfg.max_correspondence)
+    of its correspondences (:func:`~mmwave_slam.frontend.icp.point_to_line_covariance`) + ``sigma_floor``;
+    ``query``: :func:`_query` at ``pose`` (1 x N each) when already made."""
+    world, idx, line, _, _, _, _ = _residuals(source_xy, target, np.asarray(pose)[None], cfg.max_correspondence,
+                                              query)
     world, idx, line = world[0], idx[0], line[0]
     floor = np.diag(np.square(cfg.sigma_floor))
     if line.sum() < 3:
@@ -201,7 +231,7 @@ def verify(source_xy: np.ndarray, target_xy: np.ndarray | _Target, guesses: np.n
     (:func:`inflate_weak_direction`); below ``min_degeneracy_ratio`` it is refused ("degenerate").
     """
     target = target_xy if isinstance(target_xy, _Target) else _Target.build(target_xy, cfg)
-    poses, fit, rmses, scores = register_starts(source_xy, target, guesses, cfg)
+    poses, fit, rmses, scores, (dist, idx) = _register_starts(source_xy, target, guesses, cfg)
     best = 0 if scores.min() >= cfg.ambiguity_ratio * scores[0] else int(np.argmin(scores))
     pose, fitness, rmse, score = poses[best], float(fit[best]), float(rmses[best]), float(scores[best])
     if cfg.fitness_over == "visible" and target.fans is not None:
@@ -212,7 +242,7 @@ def verify(source_xy: np.ndarray, target_xy: np.ndarray | _Target, guesses: np.n
         return "poor_fitness", pose, None, fitness, rmse
     if rmse > cfg.max_rmse:
         return "high_rmse", pose, None, fitness, rmse
-    cov = covariance(source_xy, target, pose, cfg)
+    cov = covariance(source_xy, target, pose, cfg, (dist[best:best + 1], idx[best:best + 1]))
     info = np.linalg.inv(cov)
     diff = poses - pose
     diff[:, 2] = wrap_angle(diff[:, 2])
