@@ -192,6 +192,9 @@ backend:
     # refine_starts best others continue to max_iterations (all starts in one vectorized KD query).
     coarse_iterations: 4
     refine_starts: 2
+    # ...of those, only the starts whose coarse score is <= refine_ratio x the best coarse score (null: all;
+    # as configs/slam.yaml, docs/performance.md "Keyframe side, session 3").
+    refine_ratio: 6.0
     # A start stops when its step is below this (kiss-icp's default, as frontend.icp.convergence). 1e-5
     # ran most refined starts to max_iterations; 1e-4 gives the same 114 verdicts on the 200 s corridor
     # with accepted poses within 3.3 mm and ~18 % less verification CPU (docs/performance.md).
