@@ -130,7 +130,8 @@ def add_run(sub: Sub) -> None:
     parser.add_argument("--out", required=True, help="output folder")
 
     def run(args: argparse.Namespace) -> int:
-        from mmwave_slam.eval.run import run_log, summary_lines
+        from mmwave_slam.eval.run import run_log
+        from mmwave_slam.eval.run_metrics import summary_lines
         from mmwave_slam.eval.viz import open_logger
         from mmwave_slam.io.logs import LogError, parse_topic_map
 
@@ -164,7 +165,7 @@ def add_reoptimize(sub: Sub) -> None:
 
     def run(args: argparse.Namespace) -> int:
         from mmwave_slam.eval.reoptimize import reoptimize
-        from mmwave_slam.eval.run import summary_lines
+        from mmwave_slam.eval.run_metrics import summary_lines
         from mmwave_slam.io.logs import LogError
 
         try:

@@ -188,7 +188,8 @@ def add_live(sub: Sub) -> None:
                 viz.close()
         print(f"recorded {status.recorded} events to {args.out}/bag")
         if pipe is not None and pipe.events:
-            from mmwave_slam.eval.run import summary_lines, write_online_outputs
+            from mmwave_slam.eval.run import write_online_outputs
+            from mmwave_slam.eval.run_metrics import summary_lines
 
             wall = time.perf_counter() - start
             metrics = write_online_outputs(pipe, smap, robot, cfg, args.out, f"{args.out}/bag", wall, wall)

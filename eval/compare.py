@@ -24,7 +24,7 @@ from typing import Callable, Iterable
 import numpy as np
 import yaml
 
-from mmwave_slam.configs import CONFIG_DIR, ConfigError, read_yaml
+from mmwave_slam.configs import CONFIG_DIR, ConfigError
 
 METHODS = ("dead_reckoning", "graph", "baseline", "baseline_tuned")
 RESULT = "result.json"

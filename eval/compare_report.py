@@ -16,7 +16,7 @@ import numpy as np
 
 from mmwave_slam.eval import trajectory as tr
 
-RPE_DELTA = 1.0          # m, as metrics.json of `run` (eval/run.py RPE_DELTA)
+RPE_DELTA = 1.0          # m, as metrics.json of `run` (eval/run_metrics.py RPE_DELTA)
 SPARSE_MAX_DT = 0.05     # s, nearest match to a sparse reference (eval/run.py REFERENCE_MAX_DT)
 TOLERANCE_CELLS = 1      # true-grid cells, as configs/slam.yaml mapping.metrics.tolerance_cells
 

@@ -20,7 +20,8 @@ from mmwave_slam.backend.pipeline import SlamPipeline
 from mmwave_slam.configs import ConfigError
 from mmwave_slam.configs.robot import Robot, load_robot
 from mmwave_slam.eval.frontend_cache import CACHE_NAME, CacheError, frontend_hash, load_frontend, save_frontend
-from mmwave_slam.eval.run import RunContext, json_default, read_reference, run_log, write_outputs
+from mmwave_slam.eval.run import RunContext, read_reference, run_log, write_outputs
+from mmwave_slam.eval.run_metrics import json_default
 from mmwave_slam.eval.slam_config import SlamConfig, load_slam_config
 from mmwave_slam.eval.trajectory import read_tum
 from mmwave_slam.mapping.slam_map import SlamMap

@@ -14,7 +14,8 @@ import yaml
 from mmwave_slam.backend.frontend_chain import FrontendChain
 from mmwave_slam.configs.robot import load_robot
 from mmwave_slam.eval import reoptimize as reopt
-from mmwave_slam.eval.run import run_log, summary_lines
+from mmwave_slam.eval.run import run_log
+from mmwave_slam.eval.run_metrics import summary_lines
 from mmwave_slam.eval.trajectory import read_tum
 from mmwave_slam.configs import ConfigError
 from mmwave_slam.io.bags import write_bag
