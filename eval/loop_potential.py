@@ -8,8 +8,10 @@ robot's own profile) and, with the log's ground truth:
   (``skip_keyframes`` / ``skip_distance`` older), the *true* fitness: the share of the query's local cloud
   (itself + ``submap_keyframes`` predecessors) within ``max_correspondence`` of the candidate's sequence
   submap (+- ``submap_keyframes``), both placed at the true poses; plus their true distance and heading;
+* :func:`map_overlap`: the same against all older keyframes at once (a scan-to-map factor's best case);
 * :func:`oracle_ate`: the keyframe ATE after adding the true relative pose of the pairs above a fitness
   threshold as loop factors (``sigma_floor`` sigmas) to the run's graph (batch LM): what loops could give;
+* :func:`best_near_guess`: whether the registration objective prefers the truth near the guess at all;
 * :func:`verify_pairs`: the loop verification (:func:`~mmwave_slam.backend.loop_verify.verify`, the
   profile's submap) of each query's best true pair from the graph's guess, and a registration started at
   the true pose: its verdict, fitness, RMSE and distance (m) from the truth.
@@ -34,10 +36,11 @@ from mmwave_slam.backend.g2o import read_g2o
 from mmwave_slam.backend.keyframes import planar_xy
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.loop_closure import LoopCloser
-from mmwave_slam.backend.loop_verify import register, verify
+from mmwave_slam.backend.loop_verify import register, register_starts, verify
 from mmwave_slam.backend.pipeline import SlamPipeline
 from mmwave_slam.eval.slam_config import load_slam_config, profile_path
 from mmwave_slam.eval.trajectory import interpolate_poses, umeyama_2d
+from mmwave_slam.frontend.icp import compose
 from mmwave_slam.io.events import GroundTruthPose
 from mmwave_slam.io.logs import open_log
 
@@ -90,6 +93,24 @@ def true_overlap(poses, clouds: list[np.ndarray], travelled, cfg: LoopClosureCon
     r = np.array(rows, dtype=np.float64).reshape(-1, 3)
     q, m = r[:, 0].astype(int), r[:, 1].astype(int)
     return Pairs(q, m, r[:, 2], np.hypot(*(poses[q, :2] - poses[m, :2]).T), np.abs(wrap_angle(poses[q, 2] - poses[m, 2])))
+
+
+def map_overlap(poses, clouds: list[np.ndarray], travelled, cfg: LoopClosureConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(queries, true fitness) of each query's local cloud against *all* its eligible keyframes' points at once
+    (what a scan-to-map factor on the older map could register against), true poses as :func:`true_overlap`."""
+    poses, travelled = np.asarray(poses, dtype=np.float64), np.asarray(travelled, dtype=np.float64)
+    n, w = len(poses), cfg.submap_keyframes
+    world = _world(poses, clouds)
+    queries, fitness = [], []
+    for i in range(n):
+        local = np.concatenate(world[max(0, i - w): i + 1])
+        old = np.flatnonzero((np.arange(n) <= i - cfg.skip_keyframes) & (travelled <= travelled[i] - cfg.skip_distance))
+        if len(local) < cfg.min_points or not len(old):
+            continue
+        dist, _ = cKDTree(np.concatenate([world[j] for j in old])).query(local, distance_upper_bound=cfg.max_correspondence)
+        queries.append(i)
+        fitness.append(float(np.isfinite(dist).mean()))
+    return np.array(queries, dtype=np.int64), np.array(fitness)
 
 
 def view_rank(pairs: Pairs, poses: np.ndarray, loops: list[tuple[int, int]], offset: float) -> np.ndarray:
@@ -149,6 +170,31 @@ def verify_pairs(closer: LoopCloser, loops: list[tuple[int, int]], truth: np.nda
     return out
 
 
+def best_near_guess(closer: LoopCloser, loops: list[tuple[int, int]], truth: np.ndarray,
+                    shifts=tuple(np.arange(-0.9, 0.91, 0.3)), yaws=tuple(np.radians(np.arange(-12, 12.1, 3)))) -> list[dict]:
+    """Is the truth what the registration objective prefers? For each (query, match): registrations from a grid of
+    starts around the graph's guess (``shifts`` m in x and y of the query frame x ``yaws`` rad, all refined),
+    the distance (m) from the truth of the best-scoring one, and the best score (truncated MSE, m^2) among
+    those ending within 0.1 m of the truth (NaN: none did)."""
+    est, cfg, n = closer.graph.poses(), closer.config, len(closer.keyframes)
+    travelled = np.asarray([kf.travelled for kf in closer.keyframes])
+    out = []
+    for q, m in loops:
+        eligible = (np.arange(n) <= q - cfg.skip_keyframes) & (travelled <= travelled[q] - cfg.skip_distance)
+        closer._targets.pop(m, None)
+        target = closer._target(m, eligible)
+        true_rel, guess = relative_pose(truth[m], truth[q]), relative_pose(est[m], est[q])
+        starts = np.array([compose(guess, (dx, dy, 0.0)) + [0.0, 0.0, dyaw] for dx in shifts for dy in shifts for dyaw in yaws])
+        poses, fit, _, score = register_starts(closer.local_cloud(q), target, starts,
+                                               cfg.model_copy(update={"refine_starts": len(starts)}))
+        err = np.hypot(*(poses[:, :2] - true_rel[:2]).T)
+        b, at_truth = int(np.argmin(score)), err < 0.1
+        out.append({"query": q, "match": m, "best_error": float(err[b]), "best_score": float(score[b]),
+                    "best_fitness": float(fit[b]), "starts": len(starts), "at_truth": int(at_truth.sum()),
+                    "truth_score": float(score[at_truth].min()) if at_truth.any() else float("nan")})
+    return out
+
+
 def run(log_path: str | Path, overrides: tuple = ()) -> tuple[SlamPipeline, np.ndarray]:
     """The finished pipeline on ``log_path`` (robot's profile with dotted ``overrides`` (key, value)) and the
     true pose of every keyframe (K, 3)."""
@@ -183,6 +229,10 @@ def main(argv: list[str] | None = None) -> None:
           f"true fitness >= {args.threshold}: {hi.sum()} pairs on {len(np.unique(pairs.query[hi]))} queries"
           + (f", true distance {pairs.distance[hi].min():.2f}-{pairs.distance[hi].max():.2f} m, relative heading "
              f"{np.degrees(pairs.heading[hi].min()):.0f}-{np.degrees(pairs.heading[hi].max()):.0f} deg" if hi.any() else ""))
+    mq, mfit = map_overlap(truth, clouds, [kf.travelled for kf in closer.keyframes], cfg)
+    mhi = mfit >= args.threshold
+    print(f"against all eligible keyframes at once: {mhi.sum()} of {len(mq)} queries reach {args.threshold}"
+          + (f" (keyframes {mq[mhi].min()}-{mq[mhi].max()})" if mhi.any() else ""))
     with tempfile.TemporaryDirectory() as tmp:
         closer.graph.to_g2o(Path(tmp) / "graph.g2o")
         graph, initial = read_g2o(Path(tmp) / "graph.g2o")
@@ -202,6 +252,11 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{r['query']} {r['match']} | {r['guess_error']:.3f} | {r['verdict']} {r['fitness']:.2f} {r['rmse']:.3f} "
               f"{r['error']:.3f} | {r['from_truth_error']:.3f} {np.degrees(r['from_truth_yaw_error']):.1f} "
               f"{r['from_truth_fitness']:.2f} {r['from_truth_rmse']:.3f}")
+    print("best-scoring registration of each pair from a grid around the guess (+-0.9 m x, y; +-12 deg):")
+    print("query match | error of the best m, its fitness, score m^2 | starts ending at the truth (< 0.1 m), their best score")
+    for r in best_near_guess(closer, best, truth):
+        print(f"{r['query']} {r['match']} | {r['best_error']:.2f} {r['best_fitness']:.2f} {r['best_score']:.4f} | "
+              f"{r['at_truth']}/{r['starts']} {r['truth_score']:.4f}")
     pipe.close()
 
 

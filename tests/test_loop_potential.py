@@ -10,7 +10,7 @@ import numpy as np
 
 from mmwave_slam.backend.config import LoopClosureConfig
 from mmwave_slam.backend.kinematics import relative_pose
-from mmwave_slam.eval.loop_potential import keyframe_ate, oracle_ate, true_overlap, view_rank
+from mmwave_slam.eval.loop_potential import keyframe_ate, map_overlap, oracle_ate, true_overlap, view_rank
 
 # three walls (x0, y0, x1, y1): east x = 5, north y = 8, south y = -7
 WALLS = [(5.0, -2.0, 5.0, 2.0), (-2.0, 8.0, 2.0, 8.0), (-1.0, -7.0, 6.0, -7.0)]
@@ -43,6 +43,9 @@ def test_forward_sensor_revisiting_a_wall_from_another_place():
     # the position gate proposes k2 first (0.7 m away); a view point 2 m ahead proposes k0
     assert view_rank(pairs, poses, [(3, 0)], 0.0).tolist() == [1]
     assert view_rank(pairs, poses, [(3, 0)], 2.0).tolist() == [0]
+    # against all older keyframes at once: k3 finds the east wall, k2 (south wall, never seen before) nothing
+    queries, fitness = map_overlap(poses, clouds, [0.0, 6.0, 14.0, 15.0], cfg)
+    assert queries.tolist() == [1, 2, 3] and fitness.tolist() == [0.0, 0.0, 1.0]
 
 
 def _circle_graph(yaw_bias: float):
@@ -82,7 +85,7 @@ def test_revisit_in_the_same_direction_verifies_at_the_truth(tmp_path):
     from mmwave_slam.sim.simulator import simulate
     from mmwave_slam.sim.world import load_world
     from mmwave_slam.backend.keyframes import planar_xy
-    from mmwave_slam.eval.loop_potential import run, verify_pairs
+    from mmwave_slam.eval.loop_potential import best_near_guess, run, verify_pairs
 
     robot, world = load_robot("turtlebot3_1radar"), load_world("lab_room")
     lap = [[3.5, 1.2], [3.5, 2.8], [1.2, 2.8], [1.2, 1.2]]
@@ -101,4 +104,8 @@ def test_revisit_in_the_same_direction_verifies_at_the_truth(tmp_path):
     rows = verify_pairs(closer, near[:8], truth)
     errors = np.array([r["from_truth_error"] for r in rows])
     assert np.median(errors) < 0.1, errors
+    # and the best-scoring registration around the guess is the truth for most pairs (measured 11 of 12 with the
+    # +-0.9 m grid; on lab_room's default route 0 of 18: 0.15-1.3 m off, docs/backend.md)
+    grid = best_near_guess(closer, near[::4], truth, shifts=(-0.6, -0.3, 0.0, 0.3, 0.6), yaws=np.radians([-6, -3, 0, 3, 6]))
+    assert np.mean([r["best_error"] < 0.1 for r in grid]) >= 0.7, grid
     pipe.close()
