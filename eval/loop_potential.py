@@ -17,7 +17,8 @@ robot's own profile) and, with the log's ground truth:
   the true pose: its verdict, fitness, RMSE and distance (m) from the truth.
 
 Poses (x m, y m, yaw rad) in ``map`` (graph) or the world frame (truth); the truth is base_link at each
-keyframe's time, interpolated. Reads the log twice (ground truth, then the pipeline); no file is written.
+keyframe's time, interpolated. Reads the log twice (ground truth, then the pipeline); writes nothing but a
+temporary graph.g2o.
 """
 
 from __future__ import annotations
