@@ -63,8 +63,8 @@ def _laps(laps: int, seed: int = 4) -> tuple[list[KeyframeInput], np.ndarray]:
 
 def _backend(reduced: bool) -> GraphBackend:
     cfg = load_backend_config()
-    cfg = cfg.model_copy(update={"reduced_graph": cfg.reduced_graph.model_copy(update={"enabled": reduced})})
-    return GraphBackend(cfg)
+    rg = cfg.reduced_graph.model_copy(update={"enabled": reduced, "full_graph_nodes": 0})   # from the first keyframe
+    return GraphBackend(cfg.model_copy(update={"reduced_graph": rg}))
 
 
 def _drive(backend: GraphBackend, items) -> list[tuple[int, int]]:
@@ -121,6 +121,42 @@ def test_without_the_reduced_graph_every_keyframe_is_a_node():
     assert [n for n, _ in per_lap] == [LAP + 1, 2 * LAP + 1]
 
 
+def _budget_backend(nodes: int) -> GraphBackend:
+    cfg = load_backend_config()
+    rg = cfg.reduced_graph.model_copy(update={"enabled": True, "full_graph_nodes": nodes})
+    return GraphBackend(cfg.model_copy(update={"reduced_graph": rg}))
+
+
+def test_budget_keeps_the_full_graph_until_it_is_full():
+    """full_graph_nodes N: the full graph's exact poses until N nodes, then keyframes attach (lap 3
+    adds nearly no node); a budget the run never reaches is the full graph itself."""
+    items, truth = _laps(3, seed=6)
+    budget = LAP + 20
+    full, small, big = _backend(False), _budget_backend(budget), _budget_backend(10 * LAP)
+    for b in (full, small, big):
+        b.set_scan_source(lambda key: items[key].keyframe.xy)
+    nodes = []
+    for item in items:
+        cand = SimpleNamespace(index=item.keyframe.key, t=item.keyframe.t)
+        ups = [b.update(item, cand) for b in (full, small, big)]
+        np.testing.assert_array_equal(ups[0].pose, ups[2].pose)           # never switched: the same numbers
+        if item.keyframe.key < budget:
+            np.testing.assert_array_equal(ups[0].pose, ups[1].pose)       # before the switch: identical
+            assert small.reduced is None
+        nodes.append(ups[1].graph_nodes)
+    assert big.reduced is None and len(big.graph.keys) == 3 * LAP + 1
+    red = small.reduced
+    assert red is not None and red.outcomes["adopted"] == budget and not small.switch_refused
+    assert red.outcomes["attached"] >= 0.8 * LAP, red.outcomes            # most of lap 3 attached
+    assert nodes[-1] - nodes[2 * LAP] <= 0.15 * LAP, nodes[-1]            # lap 3: (nearly) no new node
+    poses = small.poses()
+    est = np.array([poses[k] for k in range(len(truth))])
+    err = np.hypot(*(est[:, :2] - truth[:, :2]).T)
+    assert np.sqrt(np.mean(err[budget:] ** 2)) < 0.05, np.sqrt(np.mean(err[budget:] ** 2))
+    for k in range(budget):                                               # adopted nodes: keyframe k = node k
+        assert red.place_of(k)[0] == k and not red.place_of(k)[1].any()
+
+
 def test_fuse_and_invert():
     z, c = np.array([0.5, -0.2, 0.3]), np.diag([0.01, 0.04, 0.001])
     zf, cf, chi2 = fuse(z, c, z, c)
@@ -161,26 +197,35 @@ def _room_bag(tmp_path):
     return bag
 
 
+@pytest.fixture(scope="module")
+def room_bag(tmp_path_factory):
+    return _room_bag(tmp_path_factory.mktemp("room"))
+
+
 def _configs():
     from mmwave_slam.eval.slam_config import load_slam_config
 
-    base = load_slam_config()
-    reduced = dataclasses.replace(base, backend=base.backend.model_copy(update={
-        "reduced_graph": base.backend.reduced_graph.model_copy(update={"enabled": True})}))
+    loaded = load_slam_config()
+
+    def graph(**kw):
+        return dataclasses.replace(loaded, backend=loaded.backend.model_copy(update={
+            "reduced_graph": loaded.backend.reduced_graph.model_copy(update=kw)}))
+
+    base, reduced = graph(enabled=False), graph(enabled=True, full_graph_nodes=0)
     lag0 = dataclasses.replace(reduced, pipeline=reduced.pipeline.model_copy(update={"keyframe_lag": 0}))
-    return {"full": base, "reduced": reduced, "lag0": lag0}
+    return {"full": base, "reduced": reduced, "lag0": lag0, "budget": graph(enabled=True, full_graph_nodes=60)}
 
 
 def _rows(path) -> list[str]:
     return [ln for ln in path.read_text().splitlines() if not ln.startswith("#")]
 
 
-def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path):
+def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path, room_bag):
     """With the reduced graph the room run writes every output of the contract: a pose per keyframe
     and per scan, graph.g2o with the nodes only; accurate (the full graph measured 0.025 m)."""
     from mmwave_slam.eval.run import run_log
 
-    red = run_log(_room_bag(tmp_path), tmp_path / "reduced", config=_configs()["reduced"], progress=False)
+    red = run_log(room_bag, tmp_path / "reduced", config=_configs()["reduced"], progress=False)
     assert red["keyframes"] > 120
     assert red["graph"]["nodes"] < 0.8 * red["keyframes"]                  # measured 83 of 134
     assert red["graph"]["reduced_graph"]["attached"] == red["keyframes"] - red["graph"]["nodes"]
@@ -192,13 +237,28 @@ def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path):
     assert red["map"]["f1"] > 0.37                                          # measured 0.391 (full graph 0.384)
 
 
-def test_reduced_graph_keeps_full_graph_accuracy_and_worker_bytes(tmp_path):
+def test_pipeline_budget_switch_on_the_room(tmp_path, room_bag):
+    """full_graph_nodes 60: the full graph for the first 60 keyframes (~1.3 laps), then the reduced graph
+    takes over; every output of the contract still has a pose per keyframe."""
+    from mmwave_slam.eval.run import run_log
+
+    bud = run_log(room_bag, tmp_path / "budget", config=_configs()["budget"], progress=False)
+    outcomes = bud["graph"]["reduced_graph"]
+    assert outcomes["adopted"] == 60 and outcomes["attached"] > 20, outcomes
+    assert bud["keyframes"] > 120 and 60 < bud["graph"]["nodes"] < bud["keyframes"]
+    assert len(_rows(tmp_path / "budget" / "trajectory.tum")) == bud["keyframes"]
+    # measured 0.048 m (budget 45 = one lap: 0.030 as from the first keyframe; 90: 0.043; full graph 0.025):
+    # a switch in the middle of a revisit costs accuracy here (docs/backend.md "Reduced pose graph")
+    assert bud["accuracy"]["slam_keyframes"]["ate_rmse_m"] < 0.06
+
+
+def test_reduced_graph_keeps_full_graph_accuracy_and_worker_bytes(tmp_path, room_bag):
     """The room run with the full graph, the reduced graph (lag 1) and the reduced graph at lag 0:
     accuracy kept, and the worker writes the same bytes as the synchronous run."""
     from mmwave_slam.eval.run import run_log
 
-    bag = _room_bag(tmp_path)
-    m = {name: run_log(bag, tmp_path / name, config=cfg, progress=False) for name, cfg in _configs().items()}
+    m = {name: run_log(room_bag, tmp_path / name, config=cfg, progress=False) for name, cfg in _configs().items()
+         if name != "budget"}
     full, red = m["full"], m["reduced"]
     assert red["keyframes"] == full["keyframes"] and full["graph"]["nodes"] == full["keyframes"]
     assert full["graph"]["reduced_graph"] is None
@@ -208,3 +268,16 @@ def test_reduced_graph_keeps_full_graph_accuracy_and_worker_bytes(tmp_path):
     assert red["map"]["f1"] > full["map"]["f1"] - 0.03
     for name in ("trajectory.tum", "graph.g2o", "trajectory_scans.tum", "map.pgm"):
         assert (tmp_path / "reduced" / name).read_bytes() == (tmp_path / "lag0" / name).read_bytes(), name
+
+
+def test_profiles_budget():
+    """slam.yaml: the reduced graph after a 1000-node full graph; the CARMEN radar and lidar profiles keep
+    the full graph (configs/*.yaml, docs/performance.md "Bounded memory")."""
+    from mmwave_slam.configs import CONFIG_DIR
+    from mmwave_slam.eval.slam_config import load_slam_config
+
+    rg = load_slam_config().backend.reduced_graph
+    assert rg.enabled and rg.full_graph_nodes == 1000
+    for name in ("slam_carmen_radar.yaml", "slam_lidar.yaml"):
+        other = load_slam_config(CONFIG_DIR / name).backend.reduced_graph
+        assert not other.enabled and other.full_graph_nodes == 1000
