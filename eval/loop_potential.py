@@ -209,6 +209,9 @@ def run(log_path: str | Path, overrides: tuple = ()) -> tuple[SlamPipeline, np.n
     for event in log.events():
         pipe.process(event)
     pipe.finish()
+    if len(pipe.backend.loops.keyframes) != len(pipe.updates):   # nodes are then not keyframes (keys, scans)
+        raise ValueError(f"{log_path}: the reduced graph attached keyframes to nodes; measure with "
+                         "--set backend.reduced_graph.enabled=false")
     t = np.array([kf.t for kf in pipe.backend.loops.keyframes])
     return pipe, interpolate_poses(gt[:, 0], gt[:, 1:], t)[0]
 
