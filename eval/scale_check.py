@@ -10,7 +10,9 @@ with an accepted ICP step it reports
 * the yaw scale an online estimator has by each of ``times`` from ICP vs wheel yaw - weighted by the
   stated ICP yaw variance (as :class:`~mmwave_slam.backend.calibration.WheelCalibration` weighs them,
   without its gate and prior) and unweighted - with the a posteriori 1-sigma and the error vs ``k``,
-* the ICP yaw error per step (sd) next to the median stated sigma.
+* the ICP yaw error per step (sd) next to the median stated sigma,
+* with ``--turns``: the same yaw summed over each whole turn (:func:`turn_report`), the ICP's turn error
+  and the k_yaw the turn sums give.
 
 Times in s, yaw in rad, increments in the frame of the earlier candidate (docs/backend.md "Corridor
 seeds 2 and 3" quotes its output).
@@ -110,6 +112,50 @@ def yaw_report(tab: StepTable, min_rotation: float = 0.02, times=DEFAULT_TIMES, 
     return out
 
 
+def turns(tab: StepTable, min_rotation: float = 0.02) -> list[np.ndarray]:
+    """Row indices of each turn: a run of consecutive accepted steps turning the same way by at least
+    ``min_rotation`` rad of wheel yaw (one 90 deg turn of lab_room = 4-5 candidate steps of 0.5 s)."""
+    idx = np.flatnonzero(tab.ok & (np.abs(tab.wheel[:, 2]) >= min_rotation))
+    if len(idx) == 0:
+        return []
+    sign = np.sign(tab.wheel[idx, 2])
+    cut = np.flatnonzero((np.diff(idx) != 1) | (np.diff(sign) != 0)) + 1
+    return np.split(idx, cut)
+
+
+def turn_report(tab: StepTable, min_rotation: float = 0.02, min_turn: float = 0.5) -> dict:
+    """Yaw summed over whole turns (:func:`turns`) of at least ``min_turn`` rad of wheel yaw: per turn the
+    wheel, true and ICP yaw (rad) and their ratios; over the turns the rms, sd and mean of the ICP's turn
+    error (rad, > 0: the ICP turned more), the ICP and true yaw scale of the turn sums (least squares
+    through the origin, as :func:`scale_fit`) and the error of the ICP's. Summing beats the per-step
+    noise only if the ICP errors of consecutive steps cancel: ``error_rms`` below ``rss_step_error`` (root
+    sum of squares of a turn's step errors, mean over the turns) says they do, above it that they add up."""
+    rows = []
+    for g in turns(tab, min_rotation):
+        w, tr, m = tab.wheel[g, 2].sum(), tab.truth[g, 2].sum(), tab.icp[g, 2].sum()
+        if abs(w) < min_turn:
+            continue
+        rows.append({"t0": float(tab.t[g[0]]), "t1": float(tab.t[g[-1]]), "steps": len(g), "wheel": float(w),
+                     "truth": float(tr), "icp": float(m), "truth_over_wheel": float(tr / w),
+                     "icp_over_truth": float(m / tr),
+                     "rss_step_error": float(np.sqrt(np.sum((tab.icp[g, 2] - tab.truth[g, 2]) ** 2)))})
+    out = {"turns": rows, "count": len(rows)}
+    if len(rows) < 2:
+        return out | {"error_rms": float("nan"), "error_sd": float("nan"), "error_mean": float("nan"),
+                      "rss_step_error": float("nan"),
+                      "icp_scale": float("nan"), "icp_scale_sigma": float("nan"), "true_scale": float("nan"),
+                      "icp_scale_error": float("nan")}
+    w, tr, m = (np.array([r[k] for r in rows]) for k in ("wheel", "truth", "icp"))
+    err = (m - tr) * np.sign(w)                            # > 0: the ICP turned more than the robot
+    k_icp, s_icp = scale_fit(w, m)
+    k_true, _ = scale_fit(w, tr)
+    return out | {"error_rms": float(np.sqrt(np.mean(err ** 2))), "error_sd": float(np.std(err)),
+                  "error_mean": float(np.mean(err)),
+                  "rss_step_error": float(np.mean([r["rss_step_error"] for r in rows])),
+                  "icp_scale": k_icp, "icp_scale_sigma": s_icp, "true_scale": k_true,
+                  "icp_scale_error": k_icp / k_true - 1.0}
+
+
 def format_report(name: str, rep: dict) -> list[str]:
     """Printable lines of one :func:`yaw_report`."""
     lines = [f"{name}: {rep['steps']} turning steps, true wheel yaw scale {rep['true_scale']:.4f}, "
@@ -122,6 +168,19 @@ def format_report(name: str, rep: dict) -> list[str]:
     return lines
 
 
+def format_turns(rep: dict) -> list[str]:
+    """Printable lines of one :func:`turn_report`."""
+    lines = [f"  turn {r['t0']:6.1f}-{r['t1']:6.1f} s, {r['steps']} steps: wheel {r['wheel']:+.3f}, true {r['truth']:+.3f}, "
+             f"ICP {r['icp']:+.3f} rad; true / wheel {r['truth_over_wheel']:.4f}, ICP / true {r['icp_over_truth']:.4f}"
+             for r in rep["turns"]]
+    lines.append(f"  {rep['count']} turns: ICP turn error rms {rep['error_rms']:.4f} rad, sd {rep['error_sd']:.4f}, "
+                 f"mean {rep['error_mean']:+.4f} (root sum of a turn's squared step errors {rep['rss_step_error']:.4f}); "
+                 f"k from the turn sums: ICP "
+                 f"{rep['icp_scale']:.4f} +- {rep['icp_scale_sigma']:.4f}, true {rep['true_scale']:.4f} "
+                 f"(error {rep['icp_scale_error']:+.4f})")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m mmwave_slam.eval.scale_check RUN_DIR...``: print :func:`yaw_report` of each run."""
     import argparse
@@ -131,14 +190,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("runs", nargs="+", help="run folders (frontend.npz + ground_truth.tum)")
     parser.add_argument("--min-rotation", type=float, default=0.02,
                         help="rad of wheel yaw a step needs (default %(default)s, calibration.min_rotation)")
+    parser.add_argument("--turns", action="store_true",
+                        help="also sum the yaw over each whole turn (turn_report: turns of >= 0.5 rad)")
     args = parser.parse_args(argv)
     for run in args.runs:
         try:
-            rep = yaw_report(step_table(run), args.min_rotation)
+            tab = step_table(run)
         except (CacheError, TrajectoryError, ValueError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        print("\n".join(format_report(run, rep)))
+        print("\n".join(format_report(run, yaw_report(tab, args.min_rotation))))
+        if args.turns:
+            print("\n".join(format_turns(turn_report(tab, args.min_rotation))))
     return 0
 
 

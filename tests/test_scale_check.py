@@ -7,7 +7,7 @@ import pytest
 
 from mmwave_slam.backend.candidates import Candidate
 from mmwave_slam.eval.frontend_cache import CacheError, save_frontend
-from mmwave_slam.eval.scale_check import main, scale_fit, step_table, yaw_report
+from mmwave_slam.eval.scale_check import StepTable, main, scale_fit, step_table, turn_report, turns, yaw_report
 from mmwave_slam.eval.trajectory import write_tum
 from mmwave_slam.frontend.geometry import compose_increments
 from mmwave_slam.frontend.icp import IcpStep
@@ -84,3 +84,49 @@ def test_missing_inputs(tmp_path, capsys):
         step_table(tmp_path)
     assert main([str(tmp_path)]) == 2
     assert "covers none" in capsys.readouterr().err
+
+
+def _turn_table(seed=2):
+    """Eight 90 deg turns of 4 steps (alternating left / right pairs) between straight steps; ICP yaw
+    = K_ICP x truth + noise, one failed ICP step in the last turn (a 2-step and a 1-step turn remain),
+    two single 0.15 rad steps of opposite sign (below min_turn)."""
+    rng = np.random.default_rng(seed)
+    yaw = []
+    for k in range(8):
+        yaw += [0.0, 0.005, 0.0] + [(1 if k % 4 < 2 else -1) * np.pi / 8] * 4
+    yaw += [0.0, 0.15, -0.15, 0.0]                  # a left then a right step: two turns
+    truth = np.zeros((len(yaw), 3))
+    truth[:, 0], truth[:, 2] = 0.1, yaw
+    wheel = truth / np.array([1.0, 1.0, K_WHEEL])
+    icp = truth * np.array([1.0, 1.0, K_ICP]) + np.column_stack([np.zeros((len(yaw), 2)), rng.normal(0.0, 0.002, len(yaw))])
+    ok = np.ones(len(yaw), dtype=bool)
+    ok[-6] = False                                   # third step of the last 90 deg turn
+    return StepTable(0.5 * np.arange(1, len(yaw) + 1), wheel, truth, icp, np.full(len(yaw), 1e-3), ok)
+
+
+def test_turn_report():
+    tab = _turn_table()
+    groups = turns(tab)
+    assert [len(g) for g in groups] == [4] * 7 + [2, 1, 1, 1]  # the failed step splits the last turn
+    assert all(np.all(np.diff(g) == 1) for g in groups)
+    assert turn_report(tab)["count"] == 8                     # min_turn 0.5 rad: + the 2-step half (0.79 rad)
+    rep = turn_report(tab, min_turn=0.8)                       # the 7 whole turns
+    assert rep["count"] == 7
+    assert all(r["steps"] == 4 for r in rep["turns"])
+    assert rep["true_scale"] == pytest.approx(K_WHEEL, abs=1e-9)
+    assert rep["icp_scale"] == pytest.approx(K_WHEEL * K_ICP, abs=0.003)
+    assert rep["icp_scale_error"] == pytest.approx(K_ICP - 1.0, abs=0.003)
+    assert rep["error_mean"] == pytest.approx((K_ICP - 1.0) * np.pi / 2, abs=0.003)  # > 0 both ways round
+    assert rep["error_sd"] < 0.004 and rep["error_rms"] == pytest.approx(0.0157, abs=0.003)
+    # a bias adds up over a turn (4 x 0.0039 rad) while the root sum of squares grows as sqrt(4)
+    assert rep["rss_step_error"] == pytest.approx(2 * np.hypot(0.0039, 0.002), abs=0.002)
+    assert turn_report(tab, min_turn=2.0)["count"] == 0
+    assert np.isnan(turn_report(tab, min_turn=2.0)["icp_scale"])
+    assert turns(StepTable(tab.t, tab.wheel, tab.truth, tab.icp, tab.icp_var, np.zeros(len(tab.t), bool))) == []
+
+
+def test_turns_cli(tmp_path, capsys):
+    assert main([str(_run_folder(tmp_path, n=60)), "--turns"]) == 0
+    out = capsys.readouterr().out
+    assert "turns: ICP turn error rms" in out                 # single-step turns of < 0.5 rad: none counted
+    assert re.search(r"\n  0 turns", out)
