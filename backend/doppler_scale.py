@@ -32,7 +32,7 @@ from scipy.special import ndtr
 
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import DopplerConfig
-from mmwave_slam.frontend.doppler import DopplerFit, doppler_gates, ego_design, robust_linear_fit, unit_directions
+from mmwave_slam.frontend.doppler import DopplerFit, doppler_gates, ego_design, robust_linear_fit, scan_directions
 from mmwave_slam.frontend.scan import MergedScan
 
 # Numerical resolution of the deconvolution (not tunables): the grid (10 mrad) and histogram (5 mrad)
@@ -118,13 +118,15 @@ class DopplerSpeed:
         self.levers = np.array([e[:3, 3] for e in ext]).reshape(-1, 3)
         self.prior = ElevationPrior([robot.radar_model(r.name).elevation_fov_rad for r in robot.radars], sigma)
 
-    def speed(self, scan: MergedScan, fit: DopplerFit, yaw_rate: float | None = None) -> np.ndarray | None:
+    def speed(self, scan: MergedScan, fit: DopplerFit, yaw_rate: float | None = None,
+              directions: np.ndarray | None = None) -> np.ndarray | None:
         """(v m/s, w rad/s) re-solved over ``fit.inliers`` with the corrected directions; None when the
         fit was refused or fewer than 3 inliers have a direction. With ``yaw_rate`` (rad/s; ``fit`` from
-        :func:`speed_given_yaw_rate`) only ``v`` is re-solved and ``w`` is returned as given."""
+        :func:`speed_given_yaw_rate`) only ``v`` is re-solved and ``w`` is returned as given.
+        ``directions``: ``frontend.doppler.scan_directions(scan)`` when the caller has them."""
         if not fit.ok:
             return None
-        dirs = unit_directions(scan.points - scan.origin)
+        dirs = scan_directions(scan) if directions is None else directions
         use = fit.inliers & np.isfinite(dirs).all(axis=1)
         if use.sum() < 3:
             return None
@@ -146,16 +148,20 @@ class DopplerSpeed:
 
 
 def speed_given_yaw_rate(scan: MergedScan, levers: np.ndarray, resolutions: np.ndarray, yaw_rate: float,
-                         yaw_rate_var: float, cfg: DopplerConfig, rng: np.random.Generator) -> DopplerFit:
+                         yaw_rate_var: float, cfg: DopplerConfig, rng: np.random.Generator,
+                         prediction: np.ndarray | None = None, directions: np.ndarray | None = None) -> DopplerFit:
     """Forward speed ``v`` (m/s) of ``base_link`` alone, by the same RANSAC + least squares as the joint
     solve, with the yaw rate held at ``yaw_rate`` (rad/s, variance ``yaw_rate_var``; the wheels'):
     ``v_r + a_w w = a_v v``. ``levers`` (R, 3) m and ``resolutions`` (R,) m/s per radar. The fit's
-    ``params`` is ``(v,)``, its 1 x 1 covariance includes ``yaw_rate_var`` through the lever arm."""
-    dirs = unit_directions(scan.points - scan.origin)
+    ``params`` is ``(v,)``, its 1 x 1 covariance includes ``yaw_rate_var`` through the lever arm.
+    ``prediction`` (1,): an a-priori ``v`` (the wheels') seeding the solve (``robust_linear_fit``);
+    ``directions``: ``frontend.doppler.scan_directions(scan)`` when the caller has them."""
+    dirs = scan_directions(scan) if directions is None else directions.copy()
     dirs[scan.synthetic] = np.nan
     a = ego_design(dirs, np.asarray(levers, dtype=np.float64).reshape(-1, 3)[scan.radar], lateral=False)
     b = scan.doppler - a[:, 1] * yaw_rate
-    fit = robust_linear_fit(a[:, :1], b, *doppler_gates(np.asarray(resolutions)[scan.radar], len(b), cfg), cfg, rng)
+    fit = robust_linear_fit(a[:, :1], b, *doppler_gates(np.asarray(resolutions)[scan.radar], len(b), cfg), cfg, rng,
+                            prediction)
     if not fit.ok:
         return fit
     a_in = a[fit.inliers]

@@ -26,7 +26,7 @@ from mmwave_slam.backend.doppler_scale import DopplerSpeed, speed_given_yaw_rate
 from mmwave_slam.backend.kinematics import WheelOdometry
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import FrontendConfig
-from mmwave_slam.frontend.doppler import ego_motion_from_scan, flag_moving, radar_resolutions
+from mmwave_slam.frontend.doppler import ego_motion_from_scan, flag_moving, radar_resolutions, scan_directions
 from mmwave_slam.frontend.icp import IcpOdometry
 from mmwave_slam.frontend.merge import Accumulator, Merger
 from mmwave_slam.frontend.scan import MergedScan
@@ -147,29 +147,43 @@ class FrontendChain:
     def _doppler(self, scan: MergedScan) -> MergedScan:
         if not self.config.doppler.enabled or len(scan) == 0 or (scan.radar < 0).any():
             return scan
-        fit = ego_motion_from_scan(scan, self.robot, self.config.doppler, self.rng, self.resolutions)
+        wheel = self._wheel_rates(scan.t)
+        prediction = wheel[0] if wheel is not None and self.config.doppler.wheel_prediction else None
+        dirs = scan_directions(scan)
+        fit = ego_motion_from_scan(scan, self.robot, self.config.doppler, self.rng, self.resolutions,
+                                   prediction, dirs)
         self.counts["doppler_ok" if fit.ok else "doppler_refused"] += 1
-        self._calibrate_with_doppler(scan, fit)
+        self.counts["doppler_ransac"] += int(not fit.predicted)
+        self._calibrate_with_doppler(scan, fit, wheel, dirs)
         if not fit.ok:
             return scan
         self.counts["doppler_moving_points"] += int(fit.moving.sum())
         return flag_moving(scan, fit)
 
-    def _calibrate_with_doppler(self, scan: MergedScan, fit) -> None:
+    def _wheel_rates(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Raw odometry (v m/s, w rad/s) over the merge period ending at ``t`` and its 2 x 2 covariance;
+        None when the odometry does not cover the period."""
+        period = self.config.merge.period
+        try:
+            inc, inc_cov = self.odometry.increment_with_covariance(t - period, t)
+        except ValueError:
+            return None
+        wheel = np.array([np.hypot(inc[0], inc[1]) * np.sign(inc[0]), inc[2]]) / period
+        return wheel, inc_cov[np.ix_([0, 2], [0, 2])] / period ** 2
+
+    def _calibrate_with_doppler(self, scan: MergedScan, fit, wheel_rates, dirs: np.ndarray) -> None:
         """Feed the Doppler (v, w) of the merge period ending at ``scan.t`` and the raw wheel (v, w) over
-        the same period to the wheel calibration; the Doppler speed is the elevation-corrected one
-        (backend/doppler_scale.py) when the calibration will use it as a forward-speed sample. A refused
-        joint solve (one radar: yaw rate unobservable) gives a speed-only sample with w = the wheels'."""
-        period, cal = self.config.merge.period, self.calibration.config
+        the same period (``wheel_rates``, from :meth:`_wheel_rates`) to the wheel calibration; the Doppler
+        speed is the elevation-corrected one (backend/doppler_scale.py) when the calibration will use it
+        as a forward-speed sample. A refused joint solve (one radar: yaw rate unobservable) gives a
+        speed-only sample with w = the wheels'. ``dirs``: the scan's unit directions."""
+        cal = self.calibration.config
         wants_speed = cal.enabled and cal.doppler_translation
         if not fit.ok and not (wants_speed and cal.doppler_speed_only):
             return
-        try:
-            inc, inc_cov = self.odometry.increment_with_covariance(scan.t - period, scan.t)
-        except ValueError:
+        if wheel_rates is None:
             return
-        wheel = np.array([np.hypot(inc[0], inc[1]) * np.sign(inc[0]), inc[2]]) / period
-        wheel_cov = inc_cov[np.ix_([0, 2], [0, 2])] / period ** 2
+        wheel, wheel_cov = wheel_rates
         moving = wants_speed and abs(wheel[0]) >= cal.min_speed
         yaw_rate = None
         if not fit.ok:
@@ -177,14 +191,15 @@ class FrontendChain:
                 return
             yaw_rate = float(wheel[1])
             fit = speed_given_yaw_rate(scan, self.levers, self.resolutions, yaw_rate, float(wheel_cov[1, 1]),
-                                       self.config.doppler, self.rng)
+                                       self.config.doppler, self.rng,
+                                       wheel[:1] if self.config.doppler.wheel_prediction else None, dirs)
             self.counts["doppler_speed_only_ok" if fit.ok else "doppler_speed_only_refused"] += 1
             if not fit.ok:
                 return
         params = fit.params if yaw_rate is None else np.array([fit.params[0], yaw_rate])
         cov = fit.covariance[:2, :2] if yaw_rate is None else np.diag([fit.covariance[0, 0], wheel_cov[1, 1]])
         if self.doppler_speed is not None and moving:
-            speed = self.doppler_speed.speed(scan, fit, yaw_rate)
+            speed = self.doppler_speed.speed(scan, fit, yaw_rate, dirs)
             params = params if speed is None else speed
         self.calibration.update_velocity(wheel, wheel_cov, params[:2], cov, scan.t, yaw=yaw_rate is None)
 

@@ -76,6 +76,9 @@ class DopplerConfig(Strict):
     min_points: int = Field(5, ge=2, description="fewer valid points (or inliers): refuse")
     min_inlier_fraction: float = Field(0.3, ge=0, le=1, description="fewer inliers than this share: refuse")
     min_spread: float = Field(0.1, gt=0, description="smallest singular value / sqrt(N) of the design matrix")
+    wheel_prediction: bool = Field(True, description="seed the solve with the wheel (v, w), RANSAC as fallback")
+    prediction_tolerance: float = Field(0.1, ge=0, description="prediction gate widening, share of |predicted v_r|")
+    prediction_min_fraction: float = Field(0.5, ge=0, le=1, description="fewer inliers from the prediction: RANSAC")
 
 
 class UpsampleConfig(Strict):

@@ -52,6 +52,7 @@ class DopplerFit:
     inliers: np.ndarray
     moving: np.ndarray
     reason: str | None = None
+    predicted: bool = False      # solved from the a-priori prediction's inliers (no RANSAC)
 
     @property
     def ok(self) -> bool:
@@ -116,13 +117,21 @@ def _minimal_solves(am: np.ndarray, bm: np.ndarray) -> np.ndarray:
 
 
 def robust_linear_fit(a: np.ndarray, b: np.ndarray, threshold: np.ndarray, moving_threshold: np.ndarray,
-                      noise_floor: np.ndarray, cfg: DopplerConfig, rng: np.random.Generator) -> DopplerFit:
+                      noise_floor: np.ndarray, cfg: DopplerConfig, rng: np.random.Generator,
+                      prediction: np.ndarray | None = None) -> DopplerFit:
     """RANSAC (MSAC score) + least squares for ``a @ x = b`` with per-row gates.
 
     ``a`` (N, p), ``b`` (N,) m/s; ``threshold``, ``moving_threshold`` and ``noise_floor`` (N,) m/s
     are the inlier gate, the moving gate and the floor of the residual sigma. Rows with non-finite
     values are invalid (kept in the output, never inliers). Minimal sets have p rows; all
     ``cfg.ransac_hypotheses`` sets are solved at once (batched).
+
+    ``prediction`` (p,) is an a-priori ``x`` (the wheel odometry's). Its inliers, gated at ``threshold``
+    widened by ``cfg.prediction_tolerance`` of each row's predicted magnitude, seed the same least-squares
+    refinement in place of the RANSAC hypothesis (no random draws). RANSAC runs instead when fewer than
+    ``cfg.prediction_min_fraction`` of the valid rows end up inliers, or when the refined solution leaves
+    that gate on one of its inliers (it drifted away from the prediction: the wheels slip or stall).
+    ``DopplerFit.predicted`` says which.
     """
     n, p = a.shape
     valid = np.isfinite(a).all(axis=1) & np.isfinite(b)
@@ -134,21 +143,28 @@ def robust_linear_fit(a: np.ndarray, b: np.ndarray, threshold: np.ndarray, movin
     spread = _spread(av.T @ av, len(av))
     if spread < cfg.min_spread:
         return _refuse(n, valid, f"degenerate geometry: spread {spread:.3f} < {cfg.min_spread}")
-    k = cfg.ransac_hypotheses
-    sets = _smallest(rng.random((k, len(idx))), p)                          # (k, p) distinct rows
-    am, bm = av[sets], bv[sets]
-    x = _minimal_solves(am, bm)                                             # (k', p)
-    if len(x) == 0:
-        return _refuse(n, valid, "degenerate geometry: every minimal set is singular")
-    res = bv[None, :] - x @ av.T
-    cost = np.minimum(res ** 2, thr[None, :] ** 2).sum(axis=1)              # MSAC
-    inl = np.abs(res[int(np.argmin(cost))]) < thr
-    sol = x[int(np.argmin(cost))]
-    for _ in range(cfg.refine_iterations):
-        if inl.sum() < p:
-            break
-        sol = _normal_solve(av[inl], bv[inl])
-        inl = np.abs(bv - av @ sol) < thr
+    refined = None
+    if prediction is not None and np.isfinite(prediction).all():
+        x0 = np.asarray(prediction, dtype=np.float64).reshape(p)
+        gate = thr + cfg.prediction_tolerance * (np.abs(av) @ np.abs(x0))
+        refined = _refine(av, bv, thr, x0, np.abs(bv - av @ x0) < gate, cfg)
+        sol, inl = refined
+        if (inl.sum() < max(need, cfg.prediction_min_fraction * len(idx))
+                or not (np.abs(av[inl] @ (sol - x0)) < gate[inl]).all()):
+            refined = None            # the wheels do not explain the scan (slip, stale): RANSAC
+    predicted = refined is not None
+    if refined is None:
+        k = cfg.ransac_hypotheses
+        sets = _smallest(rng.random((k, len(idx))), p)                      # (k, p) distinct rows
+        am, bm = av[sets], bv[sets]
+        x = _minimal_solves(am, bm)                                         # (k', p)
+        if len(x) == 0:
+            return _refuse(n, valid, "degenerate geometry: every minimal set is singular")
+        res = bv[None, :] - x @ av.T
+        cost = np.minimum(res ** 2, thr[None, :] ** 2).sum(axis=1)          # MSAC
+        best = x[int(np.argmin(cost))]
+        refined = _refine(av, bv, thr, best, np.abs(res[int(np.argmin(cost))]) < thr, cfg)
+    sol, inl = refined
     n_in = int(inl.sum())
     need_in = max(need, int(np.ceil(cfg.min_inlier_fraction * len(idx))))
     if n_in < need_in:
@@ -168,7 +184,19 @@ def robust_linear_fit(a: np.ndarray, b: np.ndarray, threshold: np.ndarray, movin
     inliers[idx[inl]] = True
     moving = np.zeros(n, dtype=bool)
     moving[idx] = np.abs(residuals[idx]) > moving_threshold[idx]
-    return DopplerFit(sol, cov, valid, residuals, inliers, moving)
+    return DopplerFit(sol, cov, valid, residuals, inliers, moving, predicted=predicted)
+
+
+def _refine(av: np.ndarray, bv: np.ndarray, thr: np.ndarray, sol: np.ndarray, inl: np.ndarray,
+            cfg: DopplerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``cfg.refine_iterations`` rounds of least squares on the inliers ``inl`` and re-classification at
+    ``thr`` from the starting solution ``sol``; returns the solution and its inlier mask."""
+    for _ in range(cfg.refine_iterations):
+        if inl.sum() < len(sol):
+            break
+        sol = _normal_solve(av[inl], bv[inl])
+        inl = np.abs(bv - av @ sol) < thr
+    return sol, inl
 
 
 def unit_directions(xyz: np.ndarray) -> np.ndarray:
@@ -213,16 +241,18 @@ def ego_design(directions: np.ndarray, levers: np.ndarray, lateral: bool) -> np.
 
 
 def ego_motion(directions: np.ndarray, levers: np.ndarray, doppler: np.ndarray,
-               resolution: np.ndarray | float, cfg: DopplerConfig, rng: np.random.Generator) -> DopplerFit:
+               resolution: np.ndarray | float, cfg: DopplerConfig, rng: np.random.Generator,
+               prediction: np.ndarray | None = None) -> DopplerFit:
     """Planar base motion (v m/s, w rad/s[, v_y m/s]) from the points of all radars jointly.
 
     ``directions`` (N, 3) unit radar -> point and ``levers`` (N, 3) m radar position, both in
     ``base_link``; ``doppler`` (N,) m/s; ``resolution`` m/s per point or scalar. ``v_y`` is solved
-    only with ``cfg.estimate_lateral`` (else 0: non-holonomic base).
+    only with ``cfg.estimate_lateral`` (else 0: non-holonomic base). ``prediction``: an a-priori
+    (v, w[, v_y]) (the wheels') seeding the solve, see :func:`robust_linear_fit`.
     """
     a = ego_design(np.asarray(directions, float), np.asarray(levers, float), cfg.estimate_lateral)
     doppler = np.asarray(doppler, dtype=np.float64)
-    return robust_linear_fit(a, doppler, *doppler_gates(resolution, len(doppler), cfg), cfg, rng)
+    return robust_linear_fit(a, doppler, *doppler_gates(resolution, len(doppler), cfg), cfg, rng, prediction)
 
 
 def radar_resolutions(robot: Robot, cfg: DopplerConfig) -> np.ndarray:
@@ -273,14 +303,21 @@ def _levers(robot: Robot) -> np.ndarray:
 
 
 def ego_motion_from_scan(scan: MergedScan, robot: Robot, cfg: DopplerConfig, rng: np.random.Generator,
-                         resolutions: np.ndarray | None = None) -> DopplerFit:
+                         resolutions: np.ndarray | None = None, prediction: np.ndarray | None = None,
+                         directions: np.ndarray | None = None) -> DopplerFit:
     """:func:`ego_motion` on a merged scan: directions from each point's ``origin``, lever arms
-    from the robot's mounts (``scan.radar`` indexes ``robot.radars``); synthetic points are invalid."""
+    from the robot's mounts (``scan.radar`` indexes ``robot.radars``); synthetic points are invalid.
+    ``directions``: :func:`scan_directions` of ``scan`` when the caller has them already."""
     levers = _levers(robot)[scan.radar]
     res_of = radar_resolutions(robot, cfg) if resolutions is None else np.asarray(resolutions, float)
-    dirs = unit_directions(scan.points - scan.origin)
+    dirs = scan_directions(scan) if directions is None else directions.copy()
     dirs[scan.synthetic] = np.nan
-    return ego_motion(dirs, levers.reshape(-1, 3), scan.doppler, res_of[scan.radar], cfg, rng)
+    return ego_motion(dirs, levers.reshape(-1, 3), scan.doppler, res_of[scan.radar], cfg, rng, prediction)
+
+
+def scan_directions(scan: MergedScan) -> np.ndarray:
+    """Unit vectors (N, 3) in ``base_link`` from each point's radar (``origin``) to the point."""
+    return unit_directions(scan.points - scan.origin)
 
 
 def flag_moving(scan: MergedScan, fit: DopplerFit) -> MergedScan:

@@ -220,3 +220,55 @@ def test_closed_form_spread_and_normal_solve_match_svd_and_lstsq():
             np.testing.assert_allclose(_normal_solve(a, b), np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-9, atol=1e-12)
     singular = np.ones((5, 2))
     np.testing.assert_allclose(_normal_solve(singular, np.arange(5.0)), np.linalg.lstsq(singular, np.arange(5.0), rcond=None)[0])
+
+
+def _crowded_scan(rng: np.random.Generator, v: float, w: float):
+    """Design rows, Doppler and outlier mask of a 3-radar scan: 60 static points with the simulator's
+    noise plus 25 % walkers 1.5-3 bins off, for base motion (v, w)."""
+    robot = load_robot("thesis_3radar")
+    fit_frames = frames_for(robot, v, w, rng, n=20)
+    dirs, levers, dop = [], [], []
+    for frame in fit_frames:
+        ext = robot.extrinsic(frame.sensor)
+        dirs.append(dp.unit_directions(frame.points[:, :3]) @ ext[:3, :3].T)
+        levers.append(np.broadcast_to(ext[:3, 3], (len(frame.points), 3)))
+        dop.append(frame.points[:, 3])
+    dirs, levers, dop = np.vstack(dirs), np.vstack(levers), np.concatenate(dop)
+    dop = dop + rng.normal(0.0, 0.2 * RES, len(dop))
+    bad = rng.random(len(dop)) < 0.25
+    dop[bad] += rng.choice([-1, 1], bad.sum()) * rng.uniform(1.5 * RES, 3 * RES, bad.sum())
+    return dirs, levers, dop, bad
+
+
+def test_wheel_seeded_solve_matches_ransac_and_draws_nothing() -> None:
+    """A prediction within its tolerance gives the RANSAC result (same inliers, same least squares)
+    without touching the generator; a 5 % mis-scaled prediction gives the very same solve (the gate
+    is re-centred on the Doppler solution), so the wheel scale cannot leak into the calibration."""
+    rng = np.random.default_rng(21)
+    dirs, levers, dop, bad = _crowded_scan(rng, 0.5, 0.3)
+    ransac = dp.ego_motion(dirs, levers, dop, RES, CFG, np.random.default_rng(1))
+    assert ransac.ok and not ransac.predicted
+    gen = np.random.default_rng(1)
+    state = gen.bit_generator.state
+    for scale in (1.0, 1.05, 0.95):
+        fit = dp.ego_motion(dirs, levers, dop, RES, CFG, gen, prediction=np.array([0.5, 0.3]) * scale)
+        assert fit.predicted and fit.ok
+        np.testing.assert_array_equal(fit.params, ransac.params)
+        np.testing.assert_array_equal(fit.moving, ransac.moving)
+        np.testing.assert_array_equal(fit.covariance, ransac.covariance)
+    assert gen.bit_generator.state == state                       # no random draws
+    assert fit.moving[bad].mean() > 0.9 and fit.moving[~bad].mean() < 0.05
+
+
+def test_wheel_seeded_solve_falls_back_to_ransac_when_the_wheels_are_wrong() -> None:
+    """Stalled wheels (prediction 0 while driving at 0.9 m/s: ~2 bins off everywhere) explain too
+    few points: the solve is RANSAC's, as without a prediction."""
+    rng = np.random.default_rng(22)
+    dirs, levers, dop, _ = _crowded_scan(rng, 0.9, 0.0)
+    fit = dp.ego_motion(dirs, levers, dop, RES, CFG, np.random.default_rng(3), prediction=np.zeros(2))
+    ransac = dp.ego_motion(dirs, levers, dop, RES, CFG, np.random.default_rng(3))
+    assert fit.ok and not fit.predicted
+    np.testing.assert_array_equal(fit.params, ransac.params)
+    assert abs(fit.params[0] - 0.9) < 0.05
+    loose = CFG.model_copy(update={"prediction_min_fraction": 0.0})   # the count alone would accept it
+    assert not dp.ego_motion(dirs, levers, dop, RES, loose, np.random.default_rng(3), prediction=np.zeros(2)).predicted
