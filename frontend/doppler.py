@@ -84,11 +84,24 @@ def _spread(gram: np.ndarray, rows: int) -> float:
 
 def _normal_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Least squares ``a @ x = b`` by the normal equations (``a`` full rank: its spread was checked
-    or its rows are a consensus set); lstsq when they are singular."""
+    or its rows are a consensus set), 2 x 2 in closed form; lstsq when they are singular."""
+    gram, rhs = a.T @ a, a.T @ b
+    if gram.shape == (2, 2):
+        det = gram[0, 0] * gram[1, 1] - gram[0, 1] * gram[1, 0]
+        if abs(det) > _SINGULAR * (gram[0, 0] * gram[1, 1]):
+            return np.array([gram[1, 1] * rhs[0] - gram[0, 1] * rhs[1], gram[0, 0] * rhs[1] - gram[1, 0] * rhs[0]]) / det
     try:
-        return np.linalg.solve(a.T @ a, a.T @ b)
+        return np.linalg.solve(gram, rhs)
     except np.linalg.LinAlgError:
         return np.linalg.lstsq(a, b, rcond=None)[0]
+
+
+def _inverse(gram: np.ndarray) -> np.ndarray:
+    """Inverse of a non-singular Gram matrix (its spread was checked), 2 x 2 in closed form."""
+    if gram.shape == (2, 2):
+        det = gram[0, 0] * gram[1, 1] - gram[0, 1] * gram[1, 0]
+        return np.array([[gram[1, 1], -gram[0, 1]], [-gram[1, 0], gram[0, 0]]]) / det
+    return np.linalg.inv(gram)
 
 
 def _smallest(keys: np.ndarray, p: int) -> np.ndarray:
@@ -177,7 +190,7 @@ def robust_linear_fit(a: np.ndarray, b: np.ndarray, threshold: np.ndarray, movin
     r_in = bv[inl] - a_in @ sol
     dof = max(n_in - p, 1)
     sigma2 = max(float(r_in @ r_in) / dof, float(np.mean(noise_floor[idx][inl] ** 2)))
-    cov = sigma2 * np.linalg.inv(gram_in)
+    cov = sigma2 * _inverse(gram_in)
     residuals = np.full(n, np.nan)
     residuals[idx] = bv - av @ sol
     inliers = np.zeros(n, dtype=bool)

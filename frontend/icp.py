@@ -74,11 +74,21 @@ def line_normals(map_xy: np.ndarray, tree: cKDTree, query: np.ndarray, k: int, r
     w = valid / np.maximum(count, 1)[:, None]
     mean = np.einsum("mk,mkd->md", w, pts)
     centred = (pts - mean[:, None, :]) * valid[..., None]
-    cov = np.einsum("mki,mkj->mij", centred, centred) / np.maximum(count, 1)[:, None, None]
-    evals, evecs = np.linalg.eigh(cov)
+    scale = 1.0 / np.maximum(count, 1)
+    a = np.einsum("mk,mk->m", centred[..., 0], centred[..., 0]) * scale     # the 2 x 2 scatter [[a, b], [b, c]]
+    b = np.einsum("mk,mk->m", centred[..., 0], centred[..., 1]) * scale
+    c = np.einsum("mk,mk->m", centred[..., 1], centred[..., 1]) * scale
+    mid, half = 0.5 * (a + c), np.hypot(0.5 * (a - c), b)
+    low, high = mid - half, mid + half                                      # eigenvalues, closed form
+    # eigenvector of ``low``: (b, low - a) or (low - c, b), whichever is the longer (better conditioned)
+    v1 = np.column_stack([b, low - a])
+    v2 = np.column_stack([low - c, b])
+    vec = np.where((np.einsum("md,md->m", v1, v1) >= np.einsum("md,md->m", v2, v2))[:, None], v1, v2)
+    norm = np.hypot(vec[:, 0], vec[:, 1])
     with np.errstate(divide="ignore", invalid="ignore"):
-        linearity = np.where((count >= 3) & (evals[:, 1] > 0), 1.0 - evals[:, 0] / evals[:, 1], 0.0)
-    return evecs[:, :, 0], linearity
+        normals = np.where((norm > 0)[:, None], vec / norm[:, None], np.array([1.0, 0.0]))   # isotropic: any
+        linearity = np.where((count >= 3) & (high > 0), 1.0 - low / high, 0.0)
+    return normals, linearity
 
 
 def point_to_line_covariance(source_world: np.ndarray, map_points: np.ndarray, normals: np.ndarray,

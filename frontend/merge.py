@@ -147,7 +147,8 @@ class Merger:
         self.stats.points_kept += len(xyz)
         for reason, n in counts.items():
             self.stats.points_dropped[reason] += n
-        origins = np.array([transform_xy(m, g.origin[None, :])[0] for m, g in zip(moves, geos)])
+        origins = np.array([g.extrinsic[:3, 3] for g in geos])     # radar positions, moved like the points
+        origins[:, :2] = np.einsum("fij,fj->fi", moves[:, :2, :2], origins[:, :2]) + moves[:, :2, 2]
         index = np.array([g.index for g in geos], dtype=int)
         scan = MergedScan(t_merge, xyz, origins[of], index[of], cols[:, 0].copy(), cols[:, 1].copy())
         self.stats.empty_scans += int(len(scan) == 0)

@@ -138,3 +138,30 @@ def test_corridor_there_and_back_icp_drift_a_third_of_wheels():
     assert report.wheel.path_length > 40.0
     assert report.icp.drift_per_metre < report.wheel.drift_per_metre / 3
     assert report.icp.max_error < report.wheel.max_error / 3
+
+
+def test_closed_form_line_normals_match_eigh():
+    """line_normals' closed-form 2 x 2 eigen-decomposition against numpy.linalg.eigh of the same
+    neighbourhood scatter: normals equal up to sign, linearity to 1e-9; isolated points get 0."""
+    from scipy.spatial import cKDTree
+
+    from mmwave_slam.frontend.icp import line_normals
+
+    rng = np.random.default_rng(4)
+    t = rng.uniform(-2, 2, 300)
+    ang = rng.uniform(0, np.pi, 6)
+    pts = np.vstack([np.column_stack([np.cos(a) * t[50 * i:50 * i + 50] + i, np.sin(a) * t[50 * i:50 * i + 50]])
+                     for i, a in enumerate(ang)] + [rng.uniform(-3, 9, (40, 2)), [[30.0, 30.0]]])
+    pts[:300] += rng.normal(0, 0.01, (300, 2))
+    tree = cKDTree(pts)
+    normals, lin = line_normals(pts, tree, pts, 10, 0.5)
+    dist, idx = tree.query(pts, k=10, distance_upper_bound=0.5)
+    for m in range(len(pts)):
+        near = pts[idx[m][np.isfinite(dist[m])]]
+        if len(near) < 3:
+            assert lin[m] == 0.0
+            continue
+        w, v = np.linalg.eigh(np.cov(near.T, bias=True))
+        assert abs(abs(normals[m] @ v[:, 0]) - 1.0) < 1e-9
+        assert lin[m] == pytest.approx(1.0 - w[0] / w[1], abs=1e-9)
+    assert np.allclose(np.hypot(normals[:, 0], normals[:, 1]), 1.0)
