@@ -32,7 +32,8 @@ from scipy.special import ndtr
 
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import DopplerConfig
-from mmwave_slam.frontend.doppler import DopplerFit, doppler_gates, ego_design, robust_linear_fit, scan_directions
+from mmwave_slam.frontend.doppler import (DopplerFit, doppler_gates, ego_design, normal_solve, robust_linear_fit,
+                                          scan_directions)
 from mmwave_slam.frontend.scan import MergedScan
 
 # Numerical resolution of the deconvolution (not tunables): the grid (10 mrad) and histogram (5 mrad)
@@ -138,10 +139,7 @@ class DopplerSpeed:
         b = scan.doppler[use]
         if yaw_rate is not None:
             b, a = b - a[:, 1] * yaw_rate, a[:, :1]
-        try:
-            sol = np.linalg.solve(a.T @ a, a.T @ b)
-        except np.linalg.LinAlgError:      # degenerate geometry (the fit itself checks its spread)
-            return None
+        sol = normal_solve(a, b)           # the fit checked the spread of these inliers
         if yaw_rate is not None:
             sol = np.array([sol[0], yaw_rate])
         return sol[:2] if np.isfinite(sol).all() else None

@@ -82,7 +82,7 @@ def _spread(gram: np.ndarray, rows: int) -> float:
     return math.sqrt(max(low, 0.0) / rows)
 
 
-def _normal_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def normal_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Least squares ``a @ x = b`` by the normal equations (``a`` full rank: its spread was checked
     or its rows are a consensus set), 2 x 2 in closed form; lstsq when they are singular."""
     gram, rhs = a.T @ a, a.T @ b
@@ -207,7 +207,7 @@ def _refine(av: np.ndarray, bv: np.ndarray, thr: np.ndarray, sol: np.ndarray, in
     for _ in range(cfg.refine_iterations):
         if inl.sum() < len(sol):
             break
-        sol = _normal_solve(av[inl], bv[inl])
+        sol = normal_solve(av[inl], bv[inl])
         inl = np.abs(bv - av @ sol) < thr
     return sol, inl
 

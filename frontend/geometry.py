@@ -141,23 +141,27 @@ def apply_frames(geometries: list[RadarGeometry], frames: list[np.ndarray], plan
     sizes = [len(f) for f in frames]
     pts = np.concatenate([np.asarray(f, dtype=np.float64).reshape(-1, 5) for f in frames]) if frames else np.zeros((0, 5))
     of = np.repeat(np.arange(len(frames)), sizes)
-    ext = np.array([g.extrinsic for g in geometries]).reshape(-1, 4, 4)[of]
+    ext = np.array([g.extrinsic for g in geometries]).reshape(-1, 4, 4)
+    # per frame: the planar move after the extrinsic as one 3 x 4 transform (z is the extrinsic's exactly)
+    move = np.asarray(planar, dtype=np.float64).reshape(-1, 3, 3)
+    full = ext[:, :3, :].copy()
+    full[:, :2, :] = np.einsum("fij,fjk->fik", move[:, :2, :2], ext[:, :2, :])
+    full[:, :2, 3] += move[:, :2, 2]
     window = np.array([g.range_window for g in geometries], dtype=np.float64).reshape(-1, 2)[of]
     band = np.array([g.height_band for g in geometries], dtype=np.float64).reshape(-1, 2)[of]
-    finite = np.isfinite(pts[:, X:Z + 1]).all(axis=1) & np.isfinite(pts[:, DOPPLER])
+    finite = np.isfinite(pts[:, X:DOPPLER + 1]).all(axis=1)            # x, y, z and Doppler
     rng = np.hypot(pts[:, 0], pts[:, 1])
     in_range = (rng >= window[:, 0]) & (rng <= window[:, 1])
-    xyz = np.einsum("nij,nj->ni", ext[:, :3, :3], pts[:, X:Z + 1]) + ext[:, :3, 3]
+    per_point = full[of]
+    xyz = np.einsum("nij,nj->ni", per_point[:, :, :3], pts[:, X:Z + 1]) + per_point[:, :, 3]
     with np.errstate(invalid="ignore"):
         in_band = (xyz[:, 2] >= band[:, 0]) & (xyz[:, 2] <= band[:, 1])
     keep = finite & in_range & in_band
-    counts = {"non_finite": int(np.count_nonzero(~finite)),
-              "range": int(np.count_nonzero(finite & ~in_range)),
-              "height": int(np.count_nonzero(finite & in_range & ~in_band))}
-    xyz, of = xyz[keep], of[keep]
-    move = np.asarray(planar, dtype=np.float64).reshape(-1, 3, 3)[of]
-    xyz[:, :2] = np.einsum("nij,nj->ni", move[:, :2, :2], xyz[:, :2]) + move[:, :2, 2]
-    return xyz, pts[keep][:, [DOPPLER, SNR]], of, counts
+    n_finite = int(np.count_nonzero(finite))
+    n_range = int(np.count_nonzero(finite & in_range))
+    counts = {"non_finite": len(pts) - n_finite, "range": n_finite - n_range, "height": n_range - int(np.count_nonzero(keep))}
+    kept = pts[keep]
+    return xyz[keep], kept[:, [DOPPLER, SNR]], of[keep], counts
 
 
 def robot_geometry(robot: Robot) -> dict[str, RadarGeometry]:

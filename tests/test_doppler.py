@@ -209,7 +209,7 @@ def test_sim_people_flagged_walls_kept() -> None:
 def test_closed_form_spread_and_normal_solve_match_svd_and_lstsq():
     """The 2 x 2 closed-form spread equals the SVD's smallest singular value / sqrt(N); the normal
     equations equal lstsq on full-rank systems and fall back to it on singular ones."""
-    from mmwave_slam.frontend.doppler import _normal_solve, _spread
+    from mmwave_slam.frontend.doppler import normal_solve, _spread
     rng = np.random.default_rng(5)
     for p in (2, 3):
         for _ in range(50):
@@ -217,9 +217,9 @@ def test_closed_form_spread_and_normal_solve_match_svd_and_lstsq():
             b = rng.normal(size=len(a))
             svd = np.linalg.svd(a, compute_uv=False)[-1] / np.sqrt(len(a))
             assert _spread(a.T @ a, len(a)) == pytest.approx(svd, rel=1e-9, abs=1e-12)
-            np.testing.assert_allclose(_normal_solve(a, b), np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(normal_solve(a, b), np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-9, atol=1e-12)
     singular = np.ones((5, 2))
-    np.testing.assert_allclose(_normal_solve(singular, np.arange(5.0)), np.linalg.lstsq(singular, np.arange(5.0), rcond=None)[0])
+    np.testing.assert_allclose(normal_solve(singular, np.arange(5.0)), np.linalg.lstsq(singular, np.arange(5.0), rcond=None)[0])
 
 
 def _crowded_scan(rng: np.random.Generator, v: float, w: float):
