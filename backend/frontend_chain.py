@@ -153,7 +153,7 @@ class FrontendChain:
         fit = ego_motion_from_scan(scan, self.robot, self.config.doppler, self.rng, self.resolutions,
                                    prediction, dirs)
         self.counts["doppler_ok" if fit.ok else "doppler_refused"] += 1
-        self.counts["doppler_ransac"] += int(not fit.predicted)
+        self.counts["doppler_wheel_seeded"] += int(fit.predicted)   # the rest of the solves ran RANSAC
         self._calibrate_with_doppler(scan, fit, wheel, dirs)
         if not fit.ok:
             return scan
@@ -194,6 +194,7 @@ class FrontendChain:
                                        self.config.doppler, self.rng,
                                        wheel[:1] if self.config.doppler.wheel_prediction else None, dirs)
             self.counts["doppler_speed_only_ok" if fit.ok else "doppler_speed_only_refused"] += 1
+            self.counts["doppler_speed_only_wheel_seeded"] += int(fit.predicted)
             if not fit.ok:
                 return
         params = fit.params if yaw_rate is None else np.array([fit.params[0], yaw_rate])

@@ -205,6 +205,7 @@ def increment_covariance(dt, w_left, w_right, wheel_radius: float, wheel_base: f
         poses.append(step_pose(poses[-1], h, v, omega, method))
     xn, yn = poses[-1][0], poses[-1][1]
     nd2 = noise_density ** 2
+    half_r, neg_dw, pos_dw = r / 2.0, -r / b, r / b
     c00 = c01 = c02 = c11 = c12 = c22 = 0.0
     for k, (h, wl, wr) in enumerate(zip(dts, wls, wrs)):
         if not h > 0:
@@ -214,15 +215,17 @@ def increment_covariance(dt, w_left, w_right, wheel_radius: float, wheel_base: f
         yaw = poses[k][2]
         cy, sy = math.cos(yaw), math.sin(yaw)
         lx, ly = xn - poses[k + 1][0], yn - poses[k + 1][1]
-        for rate, dv, dw in ((wl, r / 2.0, -r / b), (wr, r / 2.0, r / b)):   # each wheel's column
-            jx, jy, jt = a0 * dv + b0 * dw, a1 * dv + b1 * dw, h * dw
+        # each wheel's column (left: dv = r/2, dw = -r/b; right: dw = +r/b), unrolled, left first
+        for rate, dw in ((wl, neg_dw), (wr, pos_dw)):
+            jx, jy, jt = a0 * half_r + b0 * dw, a1 * half_r + b1 * dw, h * dw
             gx, gy = cy * jx - sy * jy - ly * jt, sy * jx + cy * jy + lx * jt
             var = (nd2 + slip_variance * abs(rate)) / h
-            c00 += var * gx * gx
-            c01 += var * gx * gy
-            c02 += var * gx * jt
-            c11 += var * gy * gy
-            c12 += var * gy * jt
+            vgx, vgy = var * gx, var * gy
+            c00 += vgx * gx
+            c01 += vgx * gy
+            c02 += vgx * jt
+            c11 += vgy * gy
+            c12 += vgy * jt
             c22 += var * jt * jt
     cov = np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]])
     end = np.array(poses[-1])
