@@ -286,6 +286,17 @@ frontend:
     min_points: 5                # fewer valid points or inliers: refuse (min. set 2-3 plus redundancy)
     min_inlier_fraction: 0.3     # fewer static-consistent points than this share: refuse (crowded / ambiguous)
     min_spread: 0.1              # smallest singular value / sqrt(N) of the design matrix (~ rad of angular spread)
+    # Seed the solve with the wheel odometry's (v, w) over the merge period instead of RANSAC
+    # (docs/frontend.md "Wheel-seeded solve"): its inliers, gated at the inlier gate widened by
+    # prediction_tolerance of each point's predicted |v_r|, start the same least-squares refinement
+    # (re-gated around the Doppler solution, so the wheel scale does not enter the result). RANSAC
+    # runs when fewer than prediction_min_fraction of the valid points end up inliers or the solution
+    # leaves that gate (slip, stalled or stale wheels). Tolerance 0.1: 5x the wheel scale errors the
+    # calibration sees (0.8 % / 2.3 %, docs/backend.md); min fraction 0.5: a static majority, above
+    # min_inlier_fraction (engineering choice).
+    wheel_prediction: true
+    prediction_tolerance: 0.1
+    prediction_min_fraction: 0.5
   upsample:
     # Filter and upsampler of each merged scan (thesis 4.2.5, Algorithm 3; frontend/upsample.py,
     # docs/frontend.md "Filter and upsampler"). Off by default: on 3 simulated 60 s corridor runs it
