@@ -84,8 +84,10 @@ def _spread(gram: np.ndarray, rows: int) -> float:
 
 def normal_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Least squares ``a @ x = b`` by the normal equations (``a`` full rank: its spread was checked
-    or its rows are a consensus set), 2 x 2 in closed form; lstsq when they are singular."""
+    or its rows are a consensus set), 1 x 1 and 2 x 2 in closed form; lstsq when they are singular."""
     gram, rhs = a.T @ a, a.T @ b
+    if gram.shape == (1, 1) and gram[0, 0] > 0:
+        return rhs / gram[0, 0]
     if gram.shape == (2, 2):
         det = gram[0, 0] * gram[1, 1] - gram[0, 1] * gram[1, 0]
         if abs(det) > _SINGULAR * (gram[0, 0] * gram[1, 1]):
@@ -97,7 +99,9 @@ def normal_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _inverse(gram: np.ndarray) -> np.ndarray:
-    """Inverse of a non-singular Gram matrix (its spread was checked), 2 x 2 in closed form."""
+    """Inverse of a non-singular Gram matrix (its spread was checked), 1 x 1 and 2 x 2 in closed form."""
+    if gram.shape == (1, 1):
+        return 1.0 / gram
     if gram.shape == (2, 2):
         det = gram[0, 0] * gram[1, 1] - gram[0, 1] * gram[1, 0]
         return np.array([[gram[1, 1], -gram[0, 1]], [-gram[1, 0], gram[0, 0]]]) / det
@@ -222,7 +226,8 @@ def unit_directions(xyz: np.ndarray) -> np.ndarray:
 def doppler_gates(resolution: np.ndarray | float, n: int, cfg: DopplerConfig):
     """Per-point (inlier, moving, noise-floor) thresholds in m/s for ``n`` points from the velocity
     resolution (m/s, scalar or per point) and the config's multiples of it; ValueError if not > 0."""
-    res = np.broadcast_to(np.asarray(resolution, dtype=np.float64), (n,))
+    res = np.asarray(resolution, dtype=np.float64)
+    res = res if res.shape == (n,) else np.broadcast_to(res, (n,))
     if not np.all(res > 0):
         raise ValueError(f"velocity resolution must be positive m/s, got {np.unique(res)}")
     return cfg.inlier_threshold_bins * res, cfg.moving_threshold_bins * res, cfg.noise_floor_bins * res
