@@ -64,6 +64,10 @@ class KinematicsConfig(Strict):
     max_hold: float = Field(0.1, ge=0, description="s a query may extrapolate past the last message")
     wheel_rate_noise_density: float = Field(0.01, ge=0, description="rad/s/sqrt(Hz) per wheel")
     wheel_slip_variance: float = Field(0.0025, ge=0, description="rad^2 per rad of wheel travel")
+    # 16384 messages = 5.5 min of the 50 Hz encoder stream in Python lists (the frame path queries the last
+    # second); older ones go to a scratch file, 48 B each (docs/performance.md "Bounding the pipeline's records")
+    history_in_memory: int = Field(16384, ge=1, description="wheel messages kept in RAM (up to twice this); "
+                                   "older ones are read back from a scratch file")
     calibration: WheelCalibrationConfig = WheelCalibrationConfig()
 
 
@@ -158,6 +162,8 @@ class LoopClosureConfig(Strict):
     target_cache: int = Field(128, ge=1, description="candidate submaps kept prepared for registration")
     coarse_iterations: int = Field(4, ge=1, description="ICP steps from every start before refining the best")
     refine_starts: int = Field(2, ge=0, description="starts besides the first refined to max_iterations")
+    refine_ratio: float | None = Field(6.0, ge=1, description="only starts whose coarse score is at most this "
+                                       "times the best coarse score are refined (null: no limit)")
     convergence: float = Field(1e-4, gt=0, description="a start stops when its step (norm of dx m, dy m, "
                                "dyaw rad) is below this, as frontend.icp.convergence")
     degenerate_ratio: float = Field(0.0, ge=0, le=1, description="position information ratio below which the weak direction is inflated")
@@ -170,6 +176,10 @@ class ReducedGraphConfig(Strict):
     falls on a place an existing node covers is attached to that node instead of becoming one."""
 
     enabled: bool = Field(False, description="attach keyframes to existing nodes (the graph grows with the area)")
+    # 0 = the reduced graph from the first keyframe (Johannsson et al.); N > 0 = the full graph (every
+    # keyframe a node, byte-identical to enabled: false) until it holds N nodes, then the reduced graph.
+    # 1000: 2.7 round trips of the 200 s corridor, measured in docs/performance.md "Bounded memory"
+    full_graph_nodes: int = Field(1000, ge=0, description="nodes the full graph may hold before keyframes attach")
     merge_distance: float = Field(0.3, gt=0, description="m; a node this close to the predicted pose may take it")
     merge_angle: float = Field(0.3, gt=0, description="rad; and its yaw this close")
     recent_travel: float = Field(1.0, ge=0, description="m of travel back along which nodes are recent")

@@ -22,6 +22,10 @@ backend:
     # (engineering estimate in the range of the alpha parameters of Thrun et al.,
     # Probabilistic Robotics, 2005, sect. 5.4; the thesis's gmapping srr/stt are 0.01-0.02).
     wheel_slip_variance: 0.0025
+    # Wheel messages kept in RAM (up to twice this; older ones in a scratch file, read back by
+    # pose(t) at old times, e.g. the run's odometry at every frame): 16384 = 5.5 min at 50 Hz
+    # (docs/performance.md "Bounding the pipeline's records").
+    history_in_memory: 16384
     # Online wheel calibration (backend/calibration.py, docs/backend.md "Wheel calibration"):
     # true translation = k_t x wheel translation, true yaw = k_yaw x wheel yaw, estimated by
     # recursive weighted least squares from Doppler ego-velocities and well-constrained ICP steps.
@@ -186,6 +190,12 @@ backend:
     # refine_starts best others continue to max_iterations (all starts in one vectorized KD query).
     coarse_iterations: 4
     refine_starts: 2
+    # ...of those, only the starts whose coarse score is <= refine_ratio x the best coarse score (null: all).
+    # Measured on the 114 + 114 + 65 verifications of the 200 s corridor (seeds 1, 2) and the Intel 600 s
+    # prefix: a distinct start that ends as good as the chosen one (what makes a match "ambiguous") had
+    # at most 3.6 x the best coarse score, so 6 leaves a margin; same verdicts, 21 % fewer KD-tree
+    # queries on Intel, none fewer on the corridor (docs/performance.md "Keyframe side, session 3").
+    refine_ratio: 6.0
     # A start stops when its step is below this (kiss-icp's default, as frontend.icp.convergence). 1e-5
     # ran most refined starts to max_iterations; 1e-4 gives the same 114 verdicts on the 200 s corridor
     # with accepted poses within 3.3 mm and ~18 % less verification CPU (docs/performance.md).
@@ -202,7 +212,14 @@ backend:
     # graph"): a keyframe whose predicted pose is within merge_distance / merge_angle of an existing node
     # and whose local cloud registers on that node's submap (loop_closure verification) is attached to
     # the node; the odometry since the last node becomes (or is fused into) a node-to-node factor.
-    enabled: false
+    # On by default with a budget: the full graph (every keyframe a node, the same bytes as enabled: false)
+    # until it holds full_graph_nodes nodes, then keyframes attach. 1000 = 2.7 round trips of the 200 s
+    # corridor: the 200 s corridor (372 keyframes) and the 120 s demo never reach it; the 30-minute
+    # repeated route then holds 1177 nodes instead of 3446, RSS growth over its last 10 min 11 MiB against
+    # 37 MiB over minutes 5-15, ATE <= 0.047 m per 5-minute window (full graph 0.023-0.027 m; from the
+    # first keyframe, full_graph_nodes: 0, 0.044-0.051 m). docs/performance.md "Bounded memory".
+    enabled: true
+    full_graph_nodes: 1000
     # A node on the route (one every 0.2 m) is within 0.1 m along it of a revisiting keyframe; 0.3 m /
     # 0.3 rad more take the lateral and heading spread of a repeated drive (engineering choice).
     merge_distance: 0.3
