@@ -266,9 +266,12 @@ def ego_motion(directions: np.ndarray, levers: np.ndarray, doppler: np.ndarray,
     ``directions`` (N, 3) unit radar -> point and ``levers`` (N, 3) m radar position, both in
     ``base_link``; ``doppler`` (N,) m/s; ``resolution`` m/s per point or scalar. ``v_y`` is solved
     only with ``cfg.estimate_lateral`` (else 0: non-holonomic base). ``prediction``: an a-priori
-    (v, w[, v_y]) (the wheels') seeding the solve, see :func:`robust_linear_fit`.
+    (v, w[, v_y]) (the wheels') seeding the solve, see :func:`robust_linear_fit`; a (v, w) one predicts
+    v_y = 0 for the lateral model (wheels cannot see sideways motion).
     """
     a = ego_design(np.asarray(directions, float), np.asarray(levers, float), cfg.estimate_lateral)
+    if prediction is not None and cfg.estimate_lateral and len(prediction) == 2:
+        prediction = np.append(np.asarray(prediction, dtype=np.float64), 0.0)
     doppler = np.asarray(doppler, dtype=np.float64)
     return robust_linear_fit(a, doppler, *doppler_gates(resolution, len(doppler), cfg), cfg, rng, prediction)
 

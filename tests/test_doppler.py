@@ -272,3 +272,19 @@ def test_wheel_seeded_solve_falls_back_to_ransac_when_the_wheels_are_wrong() -> 
     assert abs(fit.params[0] - 0.9) < 0.05
     loose = CFG.model_copy(update={"prediction_min_fraction": 0.0})   # the count alone would accept it
     assert not dp.ego_motion(dirs, levers, dop, RES, loose, np.random.default_rng(3), prediction=np.zeros(2)).predicted
+
+
+def test_wheel_seeded_lateral_solve_takes_a_two_component_prediction():
+    """With estimate_lateral the wheels' (v, w) predicts v_y = 0; the solve still finds v_y."""
+    robot = load_robot("thesis_3radar")
+    rng = np.random.default_rng(6)
+    cfg = CFG.model_copy(update={"estimate_lateral": True})
+    frames = frames_for(robot, 0.42, -0.65, rng, vy=0.05)
+    fit, _ = dp.ego_motion_from_frames(frames, robot, cfg, rng)
+    dirs = np.vstack([dp.unit_directions(f.points[:, :3]) @ robot.extrinsic(f.sensor)[:3, :3].T for f in frames])
+    levers = np.vstack([np.broadcast_to(robot.extrinsic(f.sensor)[:3, 3], (len(f.points), 3)) for f in frames])
+    dop = np.concatenate([f.points[:, 3] for f in frames])
+    seeded = dp.ego_motion(dirs, levers, dop, RES, cfg, rng, prediction=np.array([0.42, -0.65]))
+    assert seeded.predicted
+    np.testing.assert_allclose(seeded.params, [0.42, -0.65, 0.05], atol=1e-9)
+    np.testing.assert_allclose(seeded.params, fit.params, atol=1e-12)
