@@ -11,7 +11,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -23,7 +23,7 @@ from mmwave_slam.frontend.config import FrontendConfig
 from mmwave_slam.frontend.geometry import se2, se2_pose, transform_xy
 from mmwave_slam.frontend.icp import IcpOdometry
 from mmwave_slam.frontend.merge import Accumulator, Merger
-from mmwave_slam.io.events import GroundTruthPose
+from mmwave_slam.io.events import GroundTruthPose, RadarFrame
 
 
 @dataclass
@@ -116,18 +116,29 @@ def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=Non
                           float(np.sum(icp_ms) / max(n_merged, 1)))
 
 
+def shift_radar_stamps(events, shift_s: float) -> list:
+    """``events`` (time-ordered) with every radar frame restamped ``shift_s`` s later, re-sorted: what
+    the merge sees if the stamps were off the frames' sampling times by ``-shift_s``."""
+    if shift_s == 0.0:
+        return list(events)
+    return sorted((replace(e, t=e.t + shift_s) if isinstance(e, RadarFrame) else e for e in events),
+                  key=lambda e: e.t)
+
+
 def deskew_benefit(run, world, robot: Robot, config: FrontendConfig, min_yaw_rate: float,
-                   backend_config=None) -> dict[str, float]:
+                   backend_config=None, stamp_shift: float = 0.0) -> dict[str, float]:
     """Point-to-wall distance (m) of merged points with and without deskew, over the merged scans
-    taken while the true yaw rate exceeds ``min_yaw_rate`` (rad/s). Points > 0.5 m from any wall
-    (people, ghosts, clutter) are left out of the mean and counted."""
+    taken while the true yaw rate exceeds ``min_yaw_rate`` (rad/s); each scan is placed with the true
+    pose at its stamp. Points > 0.5 m from any wall (people, ghosts, clutter) are left out of the mean
+    and counted. ``stamp_shift`` (s) restamps the radar frames first (:func:`shift_radar_stamps`)."""
     from mmwave_slam.backend.config import load_backend_config
 
     kin = (backend_config or load_backend_config()).kinematics
+    events = shift_radar_stamps(run.events, stamp_shift)
     out: dict[str, float] = {}
     for deskew in (False, True):
         cfg = config.merge.model_copy(update={"deskew": deskew})
-        scans = list(Merger(robot, cfg, WheelOdometry.from_robot(robot, kin)).process(run.events))
+        scans = list(Merger(robot, cfg, WheelOdometry.from_robot(robot, kin)).process(events))
         t = np.array([s.t for s in scans])
         truth = ground_truth_at(run, t)
         rate = np.abs(np.gradient(truth[:, 2], t))
@@ -161,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default=None, help="slam.yaml (default configs/slam.yaml)")
     p.add_argument("--deskew-yaw-rate", type=float, default=0.3,
                    help="rad/s: merged scans turning at least this fast enter the deskew measurement")
+    p.add_argument("--stamp-shifts", default="",
+                   help="comma-separated s: also measure deskew with the radar stamps shifted by each")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -172,8 +185,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     report = odometry_drift(run, robot, config)
     desk = deskew_benefit(run, world, robot, config, args.deskew_yaw_rate)
+    try:
+        shifts = [float(x) for x in args.stamp_shifts.split(",") if x.strip()]
+    except ValueError:
+        print(f"error: --stamp-shifts wants numbers, got {args.stamp_shifts!r}", file=sys.stderr)
+        return 2
+    shifted = {x: deskew_benefit(run, world, robot, config, args.deskew_yaw_rate, stamp_shift=x)["deskew_mean"]
+               for x in shifts}
     if args.json:
-        print(json.dumps({"odometry": asdict(report), "deskew": desk}, indent=2))
+        print(json.dumps({"odometry": asdict(report), "deskew": desk,
+                          "deskew_mean_by_stamp_shift": {str(k): v for k, v in shifted.items()}}, indent=2))
         return 0
     print(f"{args.world} / {args.robot} / route {args.route}, {args.duration:.0f} s, seed {args.seed}: "
           f"{report.merged_scans} merged scans, {report.keyframes} keyframes")
@@ -189,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{desk['points']:.0f} points): point-to-wall mean {desk['raw_mean'] * 100:.1f} -> "
           f"{desk['deskew_mean'] * 100:.1f} cm, median {desk['raw_median'] * 100:.1f} -> "
           f"{desk['deskew_median'] * 100:.1f} cm")
+    for x, m in shifted.items():
+        print(f"  deskew with radar stamps shifted {x * 1e3:+.0f} ms: point-to-wall mean {m * 100:.2f} cm")
     print(f"  merge: {report.merge_stats}")
     return 0
 

@@ -160,38 +160,22 @@ def test_apply_frames_equals_per_frame_apply_and_deskew():
     assert counts == total and counts["non_finite"] == 1 and counts["range"] > 0
 
 
-def _turn_scan_wall_error(run, world, robot, events, deskew: bool, min_yaw_rate: float = 0.8) -> float:
-    """Mean distance (m) to the nearest true wall of the merged points of the scans taken while the
-    true yaw rate exceeds ``min_yaw_rate``, each scan placed with the TRUE pose at its stamp."""
-    from mmwave_slam.eval.odometry_drift import ground_truth_at
-    from mmwave_slam.frontend.geometry import transform_xy
-
-    cfg = load_frontend_config().merge.model_copy(update={"deskew": deskew})
-    scans = [s for s in Merger(robot, cfg, WheelOdometry.from_robot(robot)).process(events) if len(s)]
-    t = np.array([s.t for s in scans])
-    truth = ground_truth_at(run, t)
-    rate = np.abs(np.gradient(truth[:, 2], t))
-    d = np.concatenate([world.clearance(transform_xy(se2(p), s.points)[:, :2])
-                        for s, p, w in zip(scans, truth, rate) if w >= min_yaw_rate])
-    return float(d[d <= 0.5].mean())           # walkers, ghosts and clutter (> 0.5 m off) left out
-
 
 def test_deskewed_turning_scans_land_on_true_walls_and_stamps_are_sampling_times():
     """lab_room, one radar, in-place turns at ~1.3 rad/s: with deskew the merged points, placed with the
-    true pose at the scan's stamp, lie on the true walls (~2.3 cm, the radar's own noise) and well below
+    true pose at the scan's stamp, lie on the true walls (2.3 cm mean, the radar's own noise), well below
     the undeskewed 3.8 cm; and the simulated frames are sampled at their stamps: the merge believing
-    them 30 ms early or late (a half-period-style timing slip) is clearly worse."""
-    from dataclasses import replace
-
+    them 30 ms early or late (a half-period-style timing slip) is clearly worse (~3.3 cm)."""
+    from mmwave_slam.eval.odometry_drift import deskew_benefit
     from mmwave_slam.sim.simulator import simulate
     from mmwave_slam.sim.world import load_world
 
     robot, world = load_robot("turtlebot3_1radar"), load_world("lab_room")
     run = simulate(world, robot, 120.0, seed=1)
-    on = _turn_scan_wall_error(run, world, robot, run.events, True)
-    off = _turn_scan_wall_error(run, world, robot, run.events, False)
-    assert on < 0.03 and on < 0.75 * off
+    cfg = load_frontend_config()
+    base = deskew_benefit(run, world, robot, cfg, min_yaw_rate=0.8)
+    assert base["scans"] >= 20
+    assert base["deskew_mean"] < 0.03 and base["deskew_mean"] < 0.75 * base["raw_mean"]
     for shift in (-0.03, 0.03):
-        events = sorted((replace(e, t=e.t + shift) if isinstance(e, RadarFrame) else e for e in run.events),
-                        key=lambda e: e.t)
-        assert _turn_scan_wall_error(run, world, robot, events, True) > 1.15 * on
+        moved = deskew_benefit(run, world, robot, cfg, min_yaw_rate=0.8, stamp_shift=shift)
+        assert moved["deskew_mean"] > 1.15 * base["deskew_mean"]
