@@ -20,7 +20,7 @@ from mmwave_slam.frontend.geometry import wrap_angle
 from mmwave_slam.configs import ConfigError
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import FrontendConfig
-from mmwave_slam.frontend.geometry import se2, se2_pose, transform_xy
+from mmwave_slam.frontend.geometry import relative_pose, se2, se2_pose, transform_xy
 from mmwave_slam.frontend.icp import IcpOdometry
 from mmwave_slam.frontend.merge import Accumulator, Merger
 from mmwave_slam.io.events import GroundTruthPose, RadarFrame
@@ -75,14 +75,32 @@ def _percentiles(ms: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
 
 
-def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=None) -> OdometryReport:
-    """Run merge -> accumulate -> ICP over a simulated run; drift of wheels and of ICP + wheel prior."""
+class TruePoses:
+    """Pose source for the merger and accumulator that answers with the ground truth (deskew and
+    keyframe joining by the true motion) and passes every wheel message on to ``odometry``."""
+
+    def __init__(self, run, odometry: WheelOdometry):
+        self.run, self.odometry = run, odometry
+
+    def add(self, msg) -> bool:
+        return self.odometry.add(msg)
+
+    def pose(self, t: float) -> np.ndarray:
+        return ground_truth_at(self.run, np.array([t]))[0]
+
+
+def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=None, true_merge_poses: bool = False,
+                   steps: list | None = None) -> OdometryReport:
+    """Run merge -> accumulate -> ICP over a simulated run; drift of wheels and of ICP + wheel prior.
+    ``true_merge_poses``: the merger and accumulator use :class:`TruePoses` (an oracle; the ICP prior
+    stays the wheels'). ``steps``, when given, gets one ``(t1 s, wheel increment, IcpStep)`` per step."""
     from mmwave_slam.backend.config import load_backend_config
 
     kin = (backend_config or load_backend_config()).kinematics
     odo = WheelOdometry.from_robot(robot, kin)
-    merger = Merger(robot, config.merge, odo)
-    acc = Accumulator(config.merge.accumulate, odo)
+    poses = TruePoses(run, odo) if true_merge_poses else odo
+    merger = Merger(robot, config.merge, poses)
+    acc = Accumulator(config.merge.accumulate, poses)
     icp = IcpOdometry(config.icp)
     merge_ms, icp_ms = [], []
     times, wheel_poses, icp_poses = [], [], []
@@ -104,7 +122,9 @@ def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=Non
             icp.register(key, np.zeros(3), np.zeros((3, 3)))
         else:
             wd, wc = odo.increment_with_covariance(icp.t, key.t)
-            icp.register(key, wd, wc)
+            step = icp.register(key, wd, wc)
+            if steps is not None:
+                steps.append((key.t, wd, step))
         icp_ms.append((time.perf_counter() - t1) * 1e3)
         times.append(key.t)
         wheel_poses.append(odo.pose(key.t))
@@ -157,6 +177,29 @@ def deskew_benefit(run, world, robot: Robot, config: FrontendConfig, min_yaw_rat
     return out
 
 
+def icp_turns(run, robot: Robot, config: FrontendConfig, mode: str) -> dict:
+    """:func:`~mmwave_slam.eval.scale_check.turn_report` of the ICP steps (yaw summed over whole turns vs
+    the truth) with the merge's motion compensation ``mode``: ``off`` (no deskew), ``wheels`` (the
+    configured deskew by wheel odometry) or ``truth`` (:class:`TruePoses`); plus ``step_error_mean``
+    (rad, > 0: ICP turned more), the mean ICP-minus-true yaw of the accepted steps turning >= 0.02 rad."""
+    from mmwave_slam.eval.scale_check import StepTable, turn_report
+
+    if mode not in ("off", "wheels", "truth"):
+        raise ValueError(f"mode must be off, wheels or truth, got {mode!r}")
+    cfg = config.model_copy(update={"merge": config.merge.model_copy(update={"deskew": mode != "off"})})
+    rows: list = []
+    odometry_drift(run, robot, cfg, true_merge_poses=mode == "truth", steps=rows)
+    t = np.array([r[0] for r in rows])
+    t0 = np.array([r[2].t0 for r in rows])
+    truth = relative_pose(ground_truth_at(run, t0), ground_truth_at(run, t))
+    tab = StepTable(t, np.array([r[1] for r in rows]), truth, np.array([r[2].delta for r in rows]),
+                    np.array([r[2].covariance[2, 2] for r in rows]), np.array([r[2].ok for r in rows]))
+    turning = tab.ok & (np.abs(tab.wheel[:, 2]) >= 0.02)
+    step_err = (tab.icp[turning, 2] - tab.truth[turning, 2]) * np.sign(tab.wheel[turning, 2])
+    return turn_report(tab) | {"step_error_mean": float(step_err.mean()) if turning.any() else float("nan"),
+                               "turning_steps": int(turning.sum())}
+
+
 def main(argv: list[str] | None = None) -> int:
     from mmwave_slam.configs.robot import load_robot
     from mmwave_slam.frontend.config import load_frontend_config
@@ -174,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="rad/s: merged scans turning at least this fast enter the deskew measurement")
     p.add_argument("--stamp-shifts", default="",
                    help="comma-separated s: also measure deskew with the radar stamps shifted by each")
+    p.add_argument("--turns", action="store_true",
+                   help="also the ICP's whole-turn yaw error with deskew off / by wheels / by the true poses")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -192,8 +237,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     shifted = {x: deskew_benefit(run, world, robot, config, args.deskew_yaw_rate, stamp_shift=x)["deskew_mean"]
                for x in shifts}
+    turns = {m: icp_turns(run, robot, config, m) for m in ("off", "wheels", "truth")} if args.turns else {}
     if args.json:
-        print(json.dumps({"odometry": asdict(report), "deskew": desk,
+        print(json.dumps({"odometry": asdict(report), "deskew": desk, "turns": turns,
                           "deskew_mean_by_stamp_shift": {str(k): v for k, v in shifted.items()}}, indent=2))
         return 0
     print(f"{args.world} / {args.robot} / route {args.route}, {args.duration:.0f} s, seed {args.seed}: "
@@ -212,6 +258,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{desk['deskew_median'] * 100:.1f} cm")
     for x, m in shifted.items():
         print(f"  deskew with radar stamps shifted {x * 1e3:+.0f} ms: point-to-wall mean {m * 100:.2f} cm")
+    for m, rep in turns.items():
+        print(f"  ICP whole-turn yaw error, deskew {m:6s}: {rep['count']} turns, mean {rep['error_mean']:+.4f} rad, "
+              f"rms {rep['error_rms']:.4f} rad (> 0: the ICP turned more); per turning step "
+              f"({rep['turning_steps']}) mean {rep['step_error_mean']:+.4f} rad")
     print(f"  merge: {report.merge_stats}")
     return 0
 

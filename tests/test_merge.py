@@ -179,3 +179,21 @@ def test_deskewed_turning_scans_land_on_true_walls_and_stamps_are_sampling_times
     for shift in (-0.03, 0.03):
         moved = deskew_benefit(run, world, robot, cfg, min_yaw_rate=0.8, stamp_shift=shift)
         assert moved["deskew_mean"] > 1.15 * base["deskew_mean"]
+
+
+def test_true_poses_oracle_and_icp_turns_modes():
+    """The oracle pose source answers with the ground truth and still feeds the wheel odometry;
+    ``icp_turns`` refuses an unknown mode."""
+    from mmwave_slam.eval.odometry_drift import TruePoses, ground_truth_at, icp_turns
+    from mmwave_slam.sim.simulator import simulate
+    from mmwave_slam.sim.world import load_world
+
+    robot = load_robot("turtlebot3_1radar")
+    run = simulate(load_world("lab_room"), robot, 3.0, seed=1)
+    odo = WheelOdometry.from_robot(robot)
+    oracle = TruePoses(run, odo)
+    fed = sum(oracle.add(e) for e in run.events if isinstance(e, WheelSpeeds))
+    assert fed == len(odo) > 50
+    np.testing.assert_allclose(oracle.pose(1.234), ground_truth_at(run, np.array([1.234]))[0])
+    with pytest.raises(ValueError, match="mode"):
+        icp_turns(run, robot, load_frontend_config(), "sideways")
