@@ -1,5 +1,6 @@
 """Frontend measurements on simulated runs: odometry drift (wheels vs ICP + wheel prior), the
-deskew benefit of the merger, and per-stage time per merged frame.
+deskew benefit of the merger (also with the radar stamps shifted), the ICP's whole-turn yaw error with
+deskew off / by wheels / by the true poses, and per-stage time per merged frame.
 
 ``python -m mmwave_slam.eval.odometry_drift --world thesis_corridor --robot thesis_3radar`` prints
 the numbers quoted in docs/frontend.md. Poses (x m, y m, yaw rad) in the map frame of the world.
