@@ -5,7 +5,7 @@ events to a :class:`~mmwave_slam.backend.pipeline.SlamPipeline` with a
 :class:`~mmwave_slam.mapping.slam_map.SlamMap` attached, and :func:`write_outputs` writes
 ``trajectory.tum`` (keyframes), ``trajectory_scans.tum`` (every input scan), ``odometry.tum``,
 ``icp_odometry.tum``, ``ground_truth.tum`` (when the log has it), ``map.pgm/.yaml/.png``,
-``graph.g2o``, ``frontend.npz`` (for ``reoptimize``) and ``metrics.json``. Trajectories are in the
+``graph.g2o`` (+ ``graph_factors.txt``: its factor kinds), ``frontend.npz`` (for ``reoptimize``) and ``metrics.json``. Trajectories are in the
 SLAM ``map`` frame (the first keyframe's odometry pose); scoring aligns them (SE(2) Umeyama) to the
 reference and draws the map at the aligned poses for precision / recall / F1 against the true world.
 """
@@ -29,6 +29,7 @@ from mmwave_slam.configs import ConfigError
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.eval import trajectory as tr
 from mmwave_slam.eval.run_metrics import accuracy_metrics, graph_failures, json_default, map_score, run_metrics
+from mmwave_slam.eval.factor_consistency import FACTORS_NAME
 from mmwave_slam.eval.frontend_cache import CACHE_NAME, frontend_hash, save_frontend
 from mmwave_slam.eval.slam_config import SlamConfig, load_slam_config, profile_path
 from mmwave_slam.frontend.icp import compose
@@ -36,7 +37,6 @@ from mmwave_slam.io.events import GroundTruthPose, LaserScan, RadarFrame
 from mmwave_slam.io.carmen import match_nearest
 from mmwave_slam.io.logs import Log, LogError, open_log
 from mmwave_slam.mapping.slam_map import SlamMap
-
 
 
 @dataclass
@@ -212,9 +212,10 @@ def write_outputs(pipe: SlamPipeline, smap: SlamMap, ctx: RunContext, out: Path)
         for k, pose in pipe.backend.graph_poses({k: poses[k] for k in keys}).items():
             values.insert(k, pose2(pose))
         write_g2o(pipe.backend.graph.nonlinear_graph(robust=False), values, out / "graph.g2o")
+        write_factor_kinds(pipe, dict(zip(keys, kf_t)), out / FACTORS_NAME)
         smap.on_poses_changed(poses)
         smap.save(out / "map")
-        written += ["graph.g2o", "map.pgm", "map.yaml", "map.png"]
+        written += ["graph.g2o", FACTORS_NAME, "map.pgm", "map.yaml", "map.png"]
     metrics = run_metrics(pipe, ctx, kf_t, kf)
     metrics["graph_update_failures"] = graph_failures(pipe, mismatch)
     reduced = pipe.backend.reduced
@@ -231,6 +232,21 @@ def write_outputs(pipe: SlamPipeline, smap: SlamMap, ctx: RunContext, out: Path)
     metrics["files"] = written + ["metrics.json", CACHE_NAME]
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=json_default))
     return metrics
+
+
+def write_factor_kinds(pipe: SlamPipeline, key_t: dict[int, float], path: Path) -> None:
+    """The side file of ``graph.g2o`` (g2o has no factor kinds): ``VERTEX key t`` (graph key, time (s)
+    of its keyframe; a reduced-graph node's is the keyframe that made it) and ``EDGE i j kind``, one per
+    EDGE_SE2 of graph.g2o in the same order (``kind`` in ``backend.graph.KINDS``)."""
+    graph = pipe.backend.graph
+    reduced = pipe.backend.reduced
+    lines = [f"# {FACTORS_NAME}: the factor kind of each EDGE_SE2 of graph.g2o (same order), graph key times (s)"]
+    for key in graph.keys:
+        kf_key = reduced.node_keyframe[key] if reduced is not None else key
+        if kf_key in key_t:
+            lines.append(f"VERTEX {key} {key_t[kf_key]:.9f}")
+    lines += [f"EDGE {r.keys[0]} {r.keys[1]} {r.kind}" for r in graph.factors() if r.kind != "prior"]
+    path.write_text("\n".join(lines) + "\n")
 
 
 def keyframe_arrays(pipe: SlamPipeline, poses: dict) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray, dict]:
