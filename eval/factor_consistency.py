@@ -8,7 +8,9 @@ error is gtsam's BetweenFactor error at the true poses, ``e = Logmap(z^-1 (T_i^-
 and ``NEES = e^T I e``. A consistent Pose2 factor has NEES ~ chi2(3): mean 3, 95 % below 7.81. Per kind
 it reports the count, the NEES mean and median, the share inside the 95 % chi2 bound and, per axis
 (x, y, yaw), ``ratio = sqrt(mean((e / sigma)^2))`` (sigma = sqrt of the covariance's diagonal: > 1 is
-overconfident) and ``bias = mean(e / sigma)``. docs/backend.md "Factor consistency" quotes its output.
+overconfident) and ``bias = mean(e / sigma)``. ``--span N``: the same for chains of N consecutive wheel /
+ICP factors composed with their propagated covariance (white errors stay at NEES ~ 3, a correlated one
+such as a scale bias grows with N). docs/backend.md "Factor consistency" quotes its output.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import gtsam
 import numpy as np
 from scipy.stats import chi2
 
-from mmwave_slam.backend.g2o import G2oError, edge_arrays, read_g2o
+from mmwave_slam.backend.g2o import EdgeArrays, G2oError, edge_arrays, read_g2o
 from mmwave_slam.eval.trajectory import TrajectoryError, interpolate_poses, read_tum
 
 FACTORS_NAME = "graph_factors.txt"
@@ -80,10 +82,22 @@ def read_factor_kinds(path: str | Path) -> tuple[dict[int, float], list[tuple[in
     return times, edges
 
 
-def factor_errors(g2o_path: str | Path, kinds: list[tuple[int, int, str]], key_t: dict[int, float],
-                  gt_t: np.ndarray, gt: np.ndarray) -> FactorErrors:
-    """True error, stated covariance and NEES of every EDGE_SE2 of ``g2o_path`` (``kinds`` in its order,
-    ``key_t`` the time of each key, ``gt_t`` / ``gt`` the true poses (s; N, 3))."""
+@dataclass(frozen=True)
+class RunFactors:
+    """A run's graph factors next to the truth: ``edges`` (graph.g2o), ``kind`` per edge, ``true`` pose
+    (N keys, 3: x, y, yaw in the reference frame) of each of ``edges.keys`` and ``covered`` (the truth
+    spans the key's time)."""
+
+    edges: EdgeArrays
+    kind: np.ndarray
+    true: np.ndarray
+    covered: np.ndarray
+
+
+def load_factors(g2o_path: str | Path, kinds: list[tuple[int, int, str]], key_t: dict[int, float],
+                 gt_t: np.ndarray, gt: np.ndarray) -> RunFactors:
+    """Pair every EDGE_SE2 of ``g2o_path`` with its kind (``kinds`` in its order) and the true poses of
+    its keys (``key_t``: time (s) of each key; ``gt_t`` / ``gt``: the truth, s and (N, 3))."""
     graph, _ = read_g2o(g2o_path)
     edges = edge_arrays(graph)
     ki, kj = edges.keys[edges.i], edges.keys[edges.j]
@@ -92,16 +106,50 @@ def factor_errors(g2o_path: str | Path, kinds: list[tuple[int, int, str]], key_t
     missing = sorted(set(edges.keys.tolist()) - set(key_t))
     if missing:
         raise ValueError(f"{g2o_path}: no time for {len(missing)} graph keys (e.g. {missing[0]})")
-    t_key = np.array([key_t[int(k)] for k in edges.keys])
-    true, gap = interpolate_poses(gt_t, gt, t_key)
-    covered = gap[edges.i] <= MAX_GT_GAP
-    covered &= gap[edges.j] <= MAX_GT_GAP
-    e = np.array([gtsam.Pose2.Logmap(gtsam.Pose2(*z).between(gtsam.Pose2(*true[a]).between(gtsam.Pose2(*true[b]))))
-                  for z, a, b in zip(edges.z[covered], edges.i[covered], edges.j[covered])]).reshape(-1, 3)
-    info = edges.info[covered]
-    nees = np.einsum("ni,nij,nj->n", e, info, e)
-    kind = np.array([k for (_, _, k), c in zip(kinds, covered) if c], dtype=object)
-    return FactorErrors(kind, e, np.linalg.inv(info), nees, int((~covered).sum()))
+    true, gap = interpolate_poses(gt_t, gt, np.array([key_t[int(k)] for k in edges.keys]))
+    return RunFactors(edges, np.array([k for _, _, k in kinds], dtype=object), true, gap <= MAX_GT_GAP)
+
+
+def _errors(kind, z, cov, true_i, true_j, uncovered: int) -> FactorErrors:
+    """gtsam's BetweenFactorPose2 error at the true poses and its NEES under ``cov``."""
+    e = np.array([gtsam.Pose2.Logmap(zk.between(gtsam.Pose2(*a).between(gtsam.Pose2(*b))))
+                  for zk, a, b in zip(z, true_i, true_j)]).reshape(-1, 3)
+    nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(cov), e)
+    return FactorErrors(np.asarray(kind, dtype=object), e, np.asarray(cov).reshape(-1, 3, 3), nees, uncovered)
+
+
+def factor_errors(run: RunFactors) -> FactorErrors:
+    """True error, stated covariance and NEES of every factor whose two keys the truth covers."""
+    ed = run.edges
+    ok = run.covered[ed.i] & run.covered[ed.j]
+    z = [gtsam.Pose2(*row) for row in ed.z[ok]]
+    return _errors(run.kind[ok], z, np.linalg.inv(ed.info[ok]), run.true[ed.i[ok]], run.true[ed.j[ok]],
+                   int((~ok).sum()))
+
+
+def chain_errors(run: RunFactors, kind: str, span: int) -> FactorErrors:
+    """The same for chains of ``span`` consecutive factors k -> k + 1 of one ``kind`` (windows every
+    ``span // 2`` keys), composed with the first-order covariance ``C = Ad(z_k^-1) C Ad(z_k^-1)^T + C_k``.
+    White per-step errors keep NEES ~ 3 at any span; a correlated error (a scale bias) makes it grow."""
+    ed = run.edges
+    step = np.flatnonzero((run.kind == kind) & (ed.keys[ed.j] == ed.keys[ed.i] + 1))
+    by_start = {int(ed.i[e]): int(e) for e in step}
+    zs, covs, firsts, lasts = [], [], [], []
+    for start in range(0, ed.keys.size, max(1, span // 2)):
+        chain = [by_start.get(start + q) for q in range(span)]
+        if None in chain or not (run.covered[start] and run.covered[ed.j[chain[-1]]]):
+            continue
+        z, cov = gtsam.Pose2(*ed.z[chain[0]]), np.linalg.inv(ed.info[chain[0]])
+        for e in chain[1:]:
+            zk = gtsam.Pose2(*ed.z[e])
+            adj = zk.inverse().AdjointMap()
+            z, cov = z.compose(zk), adj @ cov @ adj.T + np.linalg.inv(ed.info[e])
+        zs.append(z)
+        covs.append(cov)
+        firsts.append(start)
+        lasts.append(int(ed.j[chain[-1]]))
+    return _errors([f"{kind} x{span}"] * len(zs), zs, np.array(covs).reshape(-1, 3, 3), run.true[firsts],
+                   run.true[lasts], 0)
 
 
 def kind_stats(err: FactorErrors) -> list[KindStats]:
@@ -117,24 +165,31 @@ def kind_stats(err: FactorErrors) -> list[KindStats]:
     return out
 
 
-def run_consistency(run_dir: str | Path) -> tuple[list[KindStats], int]:
-    """:func:`kind_stats` of a run folder (graph.g2o, graph_factors.txt, ground_truth.tum) and the
-    number of factors the truth did not cover."""
+def run_consistency(run_dir: str | Path, spans: tuple[int, ...] = ()) -> tuple[list[KindStats], int]:
+    """:func:`kind_stats` of a run folder (graph.g2o, graph_factors.txt, ground_truth.tum), then those of
+    the wheel and ICP chains of each of ``spans`` factors, and the number of factors the truth did not cover."""
     run = Path(run_dir)
     key_t, kinds = read_factor_kinds(run / FACTORS_NAME)
     gt_t, gt = read_tum(run / "ground_truth.tum")
-    err = factor_errors(run / "graph.g2o", kinds, key_t, gt_t, gt)
-    return kind_stats(err), err.uncovered
+    data = load_factors(run / "graph.g2o", kinds, key_t, gt_t, gt)
+    err = factor_errors(data)
+    stats = kind_stats(err)
+    for kind in ("wheel", "icp", "odometry"):
+        for span in spans:
+            chains = chain_errors(data, kind, span)
+            if len(chains.nees):
+                stats += kind_stats(chains)
+    return stats, err.uncovered
 
 
 def format_stats(name: str, stats: list[KindStats], uncovered: int) -> list[str]:
     """Text table of :func:`kind_stats` (one line per kind)."""
     lines = [f"{name}: factor NEES against ground truth (consistent Pose2: mean 3, 95 % inside {CHI2_95:.2f})"
              + (f"; {uncovered} factors outside the truth left out" if uncovered else ""),
-             f"{'kind':<9} {'count':>5} {'NEES mean':>9} {'median':>7} {'in 95%':>6}   "
+             f"{'kind':<10} {'count':>5} {'NEES mean':>9} {'median':>7} {'in 95%':>6}   "
              f"{'err/sigma RMS x, y, yaw':<24} {'bias (mean err/sigma) x, y, yaw'}"]
     for s in stats:
-        lines.append(f"{s.kind:<9} {s.count:>5} {s.nees_mean:>9.2f} {s.nees_median:>7.2f} {s.inside_95:>6.2f}   "
+        lines.append(f"{s.kind:<10} {s.count:>5} {s.nees_mean:>9.2f} {s.nees_median:>7.2f} {s.inside_95:>6.2f}   "
                      + f"{s.ratio[0]:>6.2f} {s.ratio[1]:>6.2f} {s.ratio[2]:>6.2f}      "
                      + f"{s.bias[0]:>+6.2f} {s.bias[1]:>+6.2f} {s.bias[2]:>+6.2f}")
     return lines
@@ -147,12 +202,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m mmwave_slam.eval.factor_consistency",
                                      description="NEES of a run's graph factors against its ground truth, per factor kind.")
     parser.add_argument("runs", nargs="+", help="run folders (graph.g2o + graph_factors.txt + ground_truth.tum)")
+    parser.add_argument("--span", type=int, nargs="*", default=[10, 40], metavar="N",
+                        help="also chains of N consecutive wheel / ICP factors (default %(default)s keyframes)")
     parser.add_argument("--json", metavar="PATH", help="also write every run's statistics to PATH")
     args = parser.parse_args(argv)
     report = {}
     for run in args.runs:
         try:
-            stats, uncovered = run_consistency(run)
+            stats, uncovered = run_consistency(run, tuple(args.span))
         except (G2oError, TrajectoryError, ValueError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

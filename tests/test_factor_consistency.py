@@ -96,3 +96,18 @@ def test_bad_inputs_are_named(tmp_path, capsys):
     path.unlink()
     with pytest.raises(ValueError, match="not found"):
         fc.run_consistency(run)
+
+
+def test_chains_tell_white_from_correlated_errors(tmp_path):
+    """Composed over 10 steps, white per-step noise stays consistent; a 10 % scale bias grows ~ N / sqrt(N)."""
+    run = _write_run(tmp_path, np.random.default_rng(3))
+    key_t, kinds = fc.read_factor_kinds(run / fc.FACTORS_NAME)
+    data = fc.load_factors(run / "graph.g2o", kinds, key_t, *fc.read_tum(run / "ground_truth.tum"))
+    good = fc.kind_stats(fc.chain_errors(data, "good", 10))[0]
+    assert good.kind == "good x10" and good.count == (N - 10) // 5   # windows every 5 keys, inside the truth
+    assert good.nees_mean == pytest.approx(3.0, abs=0.5) and np.allclose(good.ratio, 1.0, atol=0.12)
+    short1 = fc.kind_stats(fc.chain_errors(data, "short", 1))[0]
+    short10 = fc.kind_stats(fc.chain_errors(data, "short", 10))[0]
+    assert short10.bias[0] > 2.5 * short1.bias[0] > 2.0      # bias x sqrt(10) = 3.2 in sigma units
+    stats, _ = fc.run_consistency(run, spans=(10,))
+    assert "good x10" not in [s.kind for s in stats]         # chains only of the run's wheel / ICP kinds

@@ -13,6 +13,7 @@ import yaml
 
 from mmwave_slam.backend.frontend_chain import FrontendChain
 from mmwave_slam.configs.robot import load_robot
+from mmwave_slam.eval import factor_consistency as fc
 from mmwave_slam.eval import reoptimize as reopt
 from mmwave_slam.eval.run import run_log
 from mmwave_slam.eval.run_metrics import summary_lines
@@ -25,7 +26,7 @@ from mmwave_slam.sim.world import load_world
 
 DURATION = 30.0
 CONTRACT = ("trajectory.tum", "trajectory_scans.tum", "odometry.tum", "ground_truth.tum", "map.pgm", "map.yaml",
-            "map.png", "graph.g2o", "metrics.json", "frontend.npz")
+            "map.png", "graph.g2o", "graph_factors.txt", "metrics.json", "frontend.npz")
 
 
 @pytest.fixture(scope="module")
@@ -78,6 +79,21 @@ def test_run_writes_every_file_of_the_contract(run_dir):
     cal = m["wheel_calibration"]                     # its own key, not inside counts
     assert cal["enabled"] and cal["translation_steps"] > 0 and 0.98 < cal["translation_scale"] < 1.03
     assert not any(k.startswith("calibration_") for k in m["counts"])
+
+
+def test_factor_kinds_pair_with_graph_g2o(run_dir):
+    """graph_factors.txt names the kind of every EDGE_SE2 (same order) and the time of every key; the
+    consistency tool reads the run (a 30 s room run: wheel and ICP factors, each NEES finite)."""
+    key_t, kinds = fc.read_factor_kinds(run_dir / fc.FACTORS_NAME)
+    edges = [line.split()[1:3] for line in (run_dir / "graph.g2o").read_text().splitlines() if line.startswith("EDGE_SE2")]
+    assert [[str(i), str(j)] for i, j, _ in kinds] == edges
+    t_kf, _ = read_tum(run_dir / "trajectory.tum")
+    assert np.array_equal(np.array([key_t[k] for k in sorted(key_t)]), t_kf)
+    stats, _ = fc.run_consistency(run_dir, spans=(10,))
+    by = {s.kind: s for s in stats}
+    assert {"wheel", "icp", "wheel x10"} <= set(by)
+    assert len(t_kf) - 3 <= by["wheel"].count <= len(t_kf) - 1     # one per step; the last key may lie past the truth
+    assert all(np.isfinite(s.nees_mean) and 0 < s.nees_mean for s in stats)
 
 
 def test_pipeline_beats_dead_reckoning(run_dir):
