@@ -173,6 +173,10 @@ def run_consistency(run_dir: str | Path, spans: tuple[int, ...] = ()) -> tuple[l
     gt_t, gt = read_tum(run / "ground_truth.tum")
     data = load_factors(run / "graph.g2o", kinds, key_t, gt_t, gt)
     err = factor_errors(data)
+    if not len(err.nees):
+        spacing = float(np.median(np.diff(gt_t))) if len(gt_t) > 1 else float("inf")
+        raise ValueError(f"{run}: no factor has both keys within {MAX_GT_GAP} s of ground-truth samples (median "
+                         f"spacing {spacing:.3g} s; a sparse reference such as a CARMEN gfs log is no per-factor truth)")
     stats = kind_stats(err)
     for kind in ("wheel", "icp", "odometry"):
         for span in spans:

@@ -93,6 +93,11 @@ def test_bad_inputs_are_named(tmp_path, capsys):
     path.write_text("\n".join(line for line in lines if not line.startswith("VERTEX 3 ")) + "\n")
     with pytest.raises(ValueError, match="no time for 1 graph keys"):
         fc.run_consistency(run)
+    path.write_text("\n".join(lines) + "\n")
+    t, p = fc.read_tum(run / "ground_truth.tum")
+    write_tum(run / "ground_truth.tum", t[::5] + 0.25, p[::5])      # sparse, off the key times
+    with pytest.raises(ValueError, match="no factor has both keys within"):
+        fc.run_consistency(run)
     path.unlink()
     with pytest.raises(ValueError, match="not found"):
         fc.run_consistency(run)
