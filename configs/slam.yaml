@@ -21,6 +21,8 @@ backend:
     # radian turned, rad^2/rad. 2.5e-3 = a 5 % standard deviation over one wheel radian
     # (engineering estimate in the range of the alpha parameters of Thrun et al.,
     # Probabilistic Robotics, 2005, sect. 5.4; the thesis's gmapping srr/stt are 0.01-0.02).
+    # Measured (docs/backend.md "Factor consistency"): 17x the simulator's per-step error variance,
+    # but it covers undetected one-wheel slips (16 mrad); the per-step-honest 1e-4 lost 5 cm on seed 2.
     wheel_slip_variance: 0.0025
     # Wheel messages kept in RAM (up to twice this; older ones in a scratch file, read back by
     # pose(t) at old times, e.g. the run's odometry at every frame): 16384 = 5.5 min at 50 Hz
