@@ -114,7 +114,7 @@ def add_run(sub: Sub) -> None:
     parser = sub.add_parser("run", help="run SLAM over a log and write trajectories, map, graph and metrics",
                             description="Run the SLAM pipeline over a bag, MCAP file or CARMEN log and write "
                             "trajectory.tum, trajectory_scans.tum, odometry.tum, ground_truth.tum, map.pgm/yaml/png, "
-                            "graph.g2o, frontend.npz and metrics.json into --out.")
+                            "graph.g2o (+ graph_factors.txt), frontend.npz and metrics.json into --out.")
     parser.add_argument("log", help="recording: MCAP / rosbag2 folder / ROS 1 bag / CARMEN .clf/.log(.bz2)")
     parser.add_argument("--robot", help="robot name in configs/robots or a YAML path (default: the log's metadata)")
     parser.add_argument("--config", help="SLAM config YAML (default: the robot's profile, its `slam_config:` key: "
