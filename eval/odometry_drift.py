@@ -91,10 +91,13 @@ class TruePoses:
 
 
 def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=None, true_merge_poses: bool = False,
-                   steps: list | None = None) -> OdometryReport:
+                   steps: list | None = None, true_map: bool = False) -> OdometryReport:
     """Run merge -> accumulate -> ICP over a simulated run; drift of wheels and of ICP + wheel prior.
     ``true_merge_poses``: the merger and accumulator use :class:`TruePoses` (an oracle; the ICP prior
-    stays the wheels'). ``steps``, when given, gets one ``(t1 s, wheel increment, IcpStep)`` per step."""
+    stays the wheels'). ``true_map``: every keyframe enters the ICP's local map at its true pose and
+    the next step starts there (oracle ``IcpOdometry.register(map_pose=...)``; the ICP then measures
+    each step from the true previous pose). ``steps``, when given, gets one ``(t1 s, wheel increment,
+    IcpStep)`` per step."""
     from mmwave_slam.backend.config import load_backend_config
 
     kin = (backend_config or load_backend_config()).kinematics
@@ -106,6 +109,7 @@ def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=Non
     merge_ms, icp_ms = [], []
     times, wheel_poses, icp_poses = [], [], []
     n_merged = 0
+    anchor = None       # map frame of the ICP (its first keyframe at (0, 0, 0)) from the world's
     events = iter(run.events)
     scans = merger.process(events)
     while True:
@@ -120,10 +124,12 @@ def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=Non
             continue
         t1 = time.perf_counter()
         if icp.t is None:
+            anchor = np.linalg.inv(se2(ground_truth_at(run, np.array([key.t]))[0]))
             icp.register(key, np.zeros(3), np.zeros((3, 3)))
         else:
             wd, wc = odo.increment_with_covariance(icp.t, key.t)
-            step = icp.register(key, wd, wc)
+            true_pose = se2_pose(anchor @ se2(ground_truth_at(run, np.array([key.t]))[0])) if true_map else None
+            step = icp.register(key, wd, wc, map_pose=true_pose)
             if steps is not None:
                 steps.append((key.t, wd, step))
         icp_ms.append((time.perf_counter() - t1) * 1e3)
@@ -178,26 +184,35 @@ def deskew_benefit(run, world, robot: Robot, config: FrontendConfig, min_yaw_rat
     return out
 
 
-def icp_turns(run, robot: Robot, config: FrontendConfig, mode: str) -> dict:
+def icp_turns(run, robot: Robot, config: FrontendConfig, mode: str, true_map: bool = False) -> dict:
     """:func:`~mmwave_slam.eval.scale_check.turn_report` of the ICP steps (yaw summed over whole turns vs
     the truth) with the merge's motion compensation ``mode``: ``off`` (no deskew), ``wheels`` (the
-    configured deskew by wheel odometry) or ``truth`` (:class:`TruePoses`); plus ``step_error_mean``
-    (rad, > 0: ICP turned more), the mean ICP-minus-true yaw of the accepted steps turning >= 0.02 rad."""
+    configured deskew by wheel odometry) or ``truth`` (:class:`TruePoses`); ``true_map`` as in
+    :func:`odometry_drift`. Plus ``step_error_mean`` (rad, > 0: ICP turned more), the mean ICP-minus-true
+    yaw of the accepted steps turning >= 0.02 rad, ``step_error_share`` (their summed error over their
+    summed true yaw) and ``wheel_error_share`` (the same for the wheel increments)."""
     from mmwave_slam.eval.scale_check import StepTable, turn_report
 
     if mode not in ("off", "wheels", "truth"):
         raise ValueError(f"mode must be off, wheels or truth, got {mode!r}")
     cfg = config.model_copy(update={"merge": config.merge.model_copy(update={"deskew": mode != "off"})})
     rows: list = []
-    odometry_drift(run, robot, cfg, true_merge_poses=mode == "truth", steps=rows)
+    odometry_drift(run, robot, cfg, true_merge_poses=mode == "truth", steps=rows, true_map=true_map)
     t = np.array([r[0] for r in rows])
     t0 = np.array([r[2].t0 for r in rows])
     truth = relative_pose(ground_truth_at(run, t0), ground_truth_at(run, t))
     tab = StepTable(t, np.array([r[1] for r in rows]), truth, np.array([r[2].delta for r in rows]),
                     np.array([r[2].covariance[2, 2] for r in rows]), np.array([r[2].ok for r in rows]))
     turning = tab.ok & (np.abs(tab.wheel[:, 2]) >= 0.02)
-    step_err = (tab.icp[turning, 2] - tab.truth[turning, 2]) * np.sign(tab.wheel[turning, 2])
-    return turn_report(tab) | {"step_error_mean": float(step_err.mean()) if turning.any() else float("nan"),
+    sign, true_yaw = np.sign(tab.wheel[turning, 2]), np.abs(tab.truth[turning, 2]).sum()
+    step_err = (tab.icp[turning, 2] - tab.truth[turning, 2]) * sign
+    wheel_err = (tab.wheel[turning, 2] - tab.truth[turning, 2]) * sign
+    if not turning.any():
+        return turn_report(tab) | {"step_error_mean": float("nan"), "step_error_share": float("nan"),
+                                   "wheel_error_share": float("nan"), "turning_steps": 0}
+    return turn_report(tab) | {"step_error_mean": float(step_err.mean()),
+                               "step_error_share": float(step_err.sum() / true_yaw),
+                               "wheel_error_share": float(wheel_err.sum() / true_yaw),
                                "turning_steps": int(turning.sum())}
 
 
@@ -219,7 +234,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stamp-shifts", default="",
                    help="comma-separated s: also measure deskew with the radar stamps shifted by each")
     p.add_argument("--turns", action="store_true",
-                   help="also the ICP's whole-turn yaw error with deskew off / by wheels / by the true poses")
+                   help="also the ICP's whole-turn yaw error with deskew off / by wheels / by the true poses / by the "
+                        "true poses with the local map placed at the true poses (truth+map)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -238,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     shifted = {x: deskew_benefit(run, world, robot, config, args.deskew_yaw_rate, stamp_shift=x)["deskew_mean"]
                for x in shifts}
-    turns = {m: icp_turns(run, robot, config, m) for m in ("off", "wheels", "truth")} if args.turns else {}
+    turns = {m: icp_turns(run, robot, config, m.split("+")[0], true_map=m.endswith("+map"))
+             for m in ("off", "wheels", "truth", "truth+map")} if args.turns else {}
     if args.json:
         print(json.dumps({"odometry": asdict(report), "deskew": desk, "turns": turns,
                           "deskew_mean_by_stamp_shift": {str(k): v for k, v in shifted.items()}}, indent=2))
@@ -260,9 +277,10 @@ def main(argv: list[str] | None = None) -> int:
     for x, m in shifted.items():
         print(f"  deskew with radar stamps shifted {x * 1e3:+.0f} ms: point-to-wall mean {m * 100:.2f} cm")
     for m, rep in turns.items():
-        print(f"  ICP whole-turn yaw error, deskew {m:6s}: {rep['count']} turns, mean {rep['error_mean']:+.4f} rad, "
+        print(f"  ICP whole-turn yaw error, deskew {m:9s}: {rep['count']} turns, mean {rep['error_mean']:+.4f} rad, "
               f"rms {rep['error_rms']:.4f} rad (> 0: the ICP turned more); per turning step "
-              f"({rep['turning_steps']}) mean {rep['step_error_mean']:+.4f} rad")
+              f"({rep['turning_steps']}) mean {rep['step_error_mean']:+.4f} rad = "
+              f"{100 * rep['step_error_share']:+.2f} % (wheels {100 * rep['wheel_error_share']:+.2f} %)")
     print(f"  merge: {report.merge_stats}")
     return 0
 

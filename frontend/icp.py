@@ -137,11 +137,13 @@ class IcpOdometry:
         return voxel_down_sample(pts, self.config.voxel_size * self.config.source_voxel_factor) if len(pts) else pts
 
     def register(self, scan: MergedScan, wheel_delta, wheel_cov,
-                 doppler: tuple[np.ndarray, np.ndarray] | None = None) -> IcpStep | None:
+                 doppler: tuple[np.ndarray, np.ndarray] | None = None, map_pose=None) -> IcpStep | None:
         """Register ``scan`` (``base_link`` at ``scan.t``); ``wheel_delta`` (3,) and ``wheel_cov`` (3,3)
         are the wheel increment since the previous keyframe (its frame). ``doppler`` optionally gives
-        another increment and covariance over the same interval to check against. Returns None for
-        the first scan (it only starts the map)."""
+        another increment and covariance over the same interval to check against. ``map_pose`` (3,),
+        when given, replaces the fused pose as the pose (map frame) the scan enters the local map at and
+        the next step starts from (an oracle for measurements, docs/frontend.md "ICP odometry").
+        Returns None for the first scan (it only starts the map)."""
         cfg = self.config
         source = self._planar(scan)
         if self.t is None:
@@ -179,7 +181,8 @@ class IcpOdometry:
         self.counts["accepted" if ok else reason] += 1
         step = IcpStep(self.t, scan.t, ok, reason, delta, cov, wheel_delta, fused, fused_cov,
                        len(source), n_corr, ratio, m2)
-        self.pose = compose(self.pose, fused if (cfg.fuse_with_wheels or not ok) else delta)
+        self.pose = (compose(self.pose, fused if (cfg.fuse_with_wheels or not ok) else delta) if map_pose is None
+                     else np.asarray(map_pose, dtype=np.float64).copy())
         self.local_map.update(source, pose_to_matrix4(self.pose))
         self.t = scan.t
         return step

@@ -165,3 +165,24 @@ def test_closed_form_line_normals_match_eigh():
         assert abs(abs(normals[m] @ v[:, 0]) - 1.0) < 1e-9
         assert lin[m] == pytest.approx(1.0 - w[0] / w[1], abs=1e-9)
     assert np.allclose(np.hypot(normals[:, 0], normals[:, 1]), 1.0)
+
+
+def test_map_pose_places_the_scan_and_starts_the_next_step():
+    """``register(map_pose=...)`` (the measurement oracle): the scan enters the map at that pose and the
+    next step's increment is measured from it; without it the fused pose is used."""
+    rng = np.random.default_rng(5)
+    world = wall_points(CORNER, 0.02, 0.01, rng)
+    wheel_cov = np.diag([0.02, 0.02, 0.01]) ** 2
+    icp = IcpOdometry(CFG)
+    icp.register(scan_at(world, (0, 0, 0), 0.0), np.zeros(3), np.zeros((3, 3)))
+    true1, true2 = np.array([0.2, 0.0, 0.05]), np.array([0.4, 0.02, 0.10])
+    wrong = true1 + [0.0, 0.0, 0.03]        # biased wheels: the fused pose would carry part of it
+    step1 = icp.register(scan_at(world, true1, 0.5), wrong, wheel_cov, map_pose=true1)
+    assert step1.ok and abs(step1.delta[2] - true1[2]) < 0.01
+    np.testing.assert_allclose(icp.pose, true1)
+    step2 = icp.register(scan_at(world, true2, 1.0), wrong, wheel_cov)
+    assert step2.ok
+    # measured from true1 (not from the fused pose of step 1): the true increment true1 -> true2
+    from mmwave_slam.frontend.geometry import relative_pose
+    assert np.all(np.abs(step2.delta - relative_pose(true1, true2)) < [0.02, 0.02, 0.01]), step2.delta
+    assert not np.allclose(icp.pose, true2, atol=1e-9)     # no map_pose: the fused pose
