@@ -1,5 +1,6 @@
 """Frontend measurements on simulated runs: odometry drift (wheels vs ICP + wheel prior), the
-deskew benefit of the merger, and per-stage time per merged frame.
+deskew benefit of the merger (also with the radar stamps shifted), the ICP's whole-turn yaw error with
+deskew off / by wheels / by the true poses, and per-stage time per merged frame.
 
 ``python -m mmwave_slam.eval.odometry_drift --world thesis_corridor --robot thesis_3radar`` prints
 the numbers quoted in docs/frontend.md. Poses (x m, y m, yaw rad) in the map frame of the world.
@@ -11,7 +12,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -20,10 +21,10 @@ from mmwave_slam.frontend.geometry import wrap_angle
 from mmwave_slam.configs import ConfigError
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import FrontendConfig
-from mmwave_slam.frontend.geometry import se2, se2_pose, transform_xy
+from mmwave_slam.frontend.geometry import relative_pose, se2, se2_pose, transform_xy
 from mmwave_slam.frontend.icp import IcpOdometry
 from mmwave_slam.frontend.merge import Accumulator, Merger
-from mmwave_slam.io.events import GroundTruthPose
+from mmwave_slam.io.events import GroundTruthPose, RadarFrame
 
 
 @dataclass
@@ -75,14 +76,32 @@ def _percentiles(ms: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
 
 
-def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=None) -> OdometryReport:
-    """Run merge -> accumulate -> ICP over a simulated run; drift of wheels and of ICP + wheel prior."""
+class TruePoses:
+    """Pose source for the merger and accumulator that answers with the ground truth (deskew and
+    keyframe joining by the true motion) and passes every wheel message on to ``odometry``."""
+
+    def __init__(self, run, odometry: WheelOdometry):
+        self.run, self.odometry = run, odometry
+
+    def add(self, msg) -> bool:
+        return self.odometry.add(msg)
+
+    def pose(self, t: float) -> np.ndarray:
+        return ground_truth_at(self.run, np.array([t]))[0]
+
+
+def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=None, true_merge_poses: bool = False,
+                   steps: list | None = None) -> OdometryReport:
+    """Run merge -> accumulate -> ICP over a simulated run; drift of wheels and of ICP + wheel prior.
+    ``true_merge_poses``: the merger and accumulator use :class:`TruePoses` (an oracle; the ICP prior
+    stays the wheels'). ``steps``, when given, gets one ``(t1 s, wheel increment, IcpStep)`` per step."""
     from mmwave_slam.backend.config import load_backend_config
 
     kin = (backend_config or load_backend_config()).kinematics
     odo = WheelOdometry.from_robot(robot, kin)
-    merger = Merger(robot, config.merge, odo)
-    acc = Accumulator(config.merge.accumulate, odo)
+    poses = TruePoses(run, odo) if true_merge_poses else odo
+    merger = Merger(robot, config.merge, poses)
+    acc = Accumulator(config.merge.accumulate, poses)
     icp = IcpOdometry(config.icp)
     merge_ms, icp_ms = [], []
     times, wheel_poses, icp_poses = [], [], []
@@ -104,7 +123,9 @@ def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=Non
             icp.register(key, np.zeros(3), np.zeros((3, 3)))
         else:
             wd, wc = odo.increment_with_covariance(icp.t, key.t)
-            icp.register(key, wd, wc)
+            step = icp.register(key, wd, wc)
+            if steps is not None:
+                steps.append((key.t, wd, step))
         icp_ms.append((time.perf_counter() - t1) * 1e3)
         times.append(key.t)
         wheel_poses.append(odo.pose(key.t))
@@ -116,18 +137,29 @@ def odometry_drift(run, robot: Robot, config: FrontendConfig, backend_config=Non
                           float(np.sum(icp_ms) / max(n_merged, 1)))
 
 
+def shift_radar_stamps(events, shift_s: float) -> list:
+    """``events`` (time-ordered) with every radar frame restamped ``shift_s`` s later, re-sorted: what
+    the merge sees if the stamps were off the frames' sampling times by ``-shift_s``."""
+    if shift_s == 0.0:
+        return list(events)
+    return sorted((replace(e, t=e.t + shift_s) if isinstance(e, RadarFrame) else e for e in events),
+                  key=lambda e: e.t)
+
+
 def deskew_benefit(run, world, robot: Robot, config: FrontendConfig, min_yaw_rate: float,
-                   backend_config=None) -> dict[str, float]:
+                   backend_config=None, stamp_shift: float = 0.0) -> dict[str, float]:
     """Point-to-wall distance (m) of merged points with and without deskew, over the merged scans
-    taken while the true yaw rate exceeds ``min_yaw_rate`` (rad/s). Points > 0.5 m from any wall
-    (people, ghosts, clutter) are left out of the mean and counted."""
+    taken while the true yaw rate exceeds ``min_yaw_rate`` (rad/s); each scan is placed with the true
+    pose at its stamp. Points > 0.5 m from any wall (people, ghosts, clutter) are left out of the mean
+    and counted. ``stamp_shift`` (s) restamps the radar frames first (:func:`shift_radar_stamps`)."""
     from mmwave_slam.backend.config import load_backend_config
 
     kin = (backend_config or load_backend_config()).kinematics
+    events = shift_radar_stamps(run.events, stamp_shift)
     out: dict[str, float] = {}
     for deskew in (False, True):
         cfg = config.merge.model_copy(update={"deskew": deskew})
-        scans = list(Merger(robot, cfg, WheelOdometry.from_robot(robot, kin)).process(run.events))
+        scans = list(Merger(robot, cfg, WheelOdometry.from_robot(robot, kin)).process(events))
         t = np.array([s.t for s in scans])
         truth = ground_truth_at(run, t)
         rate = np.abs(np.gradient(truth[:, 2], t))
@@ -146,6 +178,29 @@ def deskew_benefit(run, world, robot: Robot, config: FrontendConfig, min_yaw_rat
     return out
 
 
+def icp_turns(run, robot: Robot, config: FrontendConfig, mode: str) -> dict:
+    """:func:`~mmwave_slam.eval.scale_check.turn_report` of the ICP steps (yaw summed over whole turns vs
+    the truth) with the merge's motion compensation ``mode``: ``off`` (no deskew), ``wheels`` (the
+    configured deskew by wheel odometry) or ``truth`` (:class:`TruePoses`); plus ``step_error_mean``
+    (rad, > 0: ICP turned more), the mean ICP-minus-true yaw of the accepted steps turning >= 0.02 rad."""
+    from mmwave_slam.eval.scale_check import StepTable, turn_report
+
+    if mode not in ("off", "wheels", "truth"):
+        raise ValueError(f"mode must be off, wheels or truth, got {mode!r}")
+    cfg = config.model_copy(update={"merge": config.merge.model_copy(update={"deskew": mode != "off"})})
+    rows: list = []
+    odometry_drift(run, robot, cfg, true_merge_poses=mode == "truth", steps=rows)
+    t = np.array([r[0] for r in rows])
+    t0 = np.array([r[2].t0 for r in rows])
+    truth = relative_pose(ground_truth_at(run, t0), ground_truth_at(run, t))
+    tab = StepTable(t, np.array([r[1] for r in rows]), truth, np.array([r[2].delta for r in rows]),
+                    np.array([r[2].covariance[2, 2] for r in rows]), np.array([r[2].ok for r in rows]))
+    turning = tab.ok & (np.abs(tab.wheel[:, 2]) >= 0.02)
+    step_err = (tab.icp[turning, 2] - tab.truth[turning, 2]) * np.sign(tab.wheel[turning, 2])
+    return turn_report(tab) | {"step_error_mean": float(step_err.mean()) if turning.any() else float("nan"),
+                               "turning_steps": int(turning.sum())}
+
+
 def main(argv: list[str] | None = None) -> int:
     from mmwave_slam.configs.robot import load_robot
     from mmwave_slam.frontend.config import load_frontend_config
@@ -161,6 +216,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default=None, help="slam.yaml (default configs/slam.yaml)")
     p.add_argument("--deskew-yaw-rate", type=float, default=0.3,
                    help="rad/s: merged scans turning at least this fast enter the deskew measurement")
+    p.add_argument("--stamp-shifts", default="",
+                   help="comma-separated s: also measure deskew with the radar stamps shifted by each")
+    p.add_argument("--turns", action="store_true",
+                   help="also the ICP's whole-turn yaw error with deskew off / by wheels / by the true poses")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     try:
@@ -172,8 +231,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     report = odometry_drift(run, robot, config)
     desk = deskew_benefit(run, world, robot, config, args.deskew_yaw_rate)
+    try:
+        shifts = [float(x) for x in args.stamp_shifts.split(",") if x.strip()]
+    except ValueError:
+        print(f"error: --stamp-shifts wants numbers, got {args.stamp_shifts!r}", file=sys.stderr)
+        return 2
+    shifted = {x: deskew_benefit(run, world, robot, config, args.deskew_yaw_rate, stamp_shift=x)["deskew_mean"]
+               for x in shifts}
+    turns = {m: icp_turns(run, robot, config, m) for m in ("off", "wheels", "truth")} if args.turns else {}
     if args.json:
-        print(json.dumps({"odometry": asdict(report), "deskew": desk}, indent=2))
+        print(json.dumps({"odometry": asdict(report), "deskew": desk, "turns": turns,
+                          "deskew_mean_by_stamp_shift": {str(k): v for k, v in shifted.items()}}, indent=2))
         return 0
     print(f"{args.world} / {args.robot} / route {args.route}, {args.duration:.0f} s, seed {args.seed}: "
           f"{report.merged_scans} merged scans, {report.keyframes} keyframes")
@@ -189,6 +257,12 @@ def main(argv: list[str] | None = None) -> int:
           f"{desk['points']:.0f} points): point-to-wall mean {desk['raw_mean'] * 100:.1f} -> "
           f"{desk['deskew_mean'] * 100:.1f} cm, median {desk['raw_median'] * 100:.1f} -> "
           f"{desk['deskew_median'] * 100:.1f} cm")
+    for x, m in shifted.items():
+        print(f"  deskew with radar stamps shifted {x * 1e3:+.0f} ms: point-to-wall mean {m * 100:.2f} cm")
+    for m, rep in turns.items():
+        print(f"  ICP whole-turn yaw error, deskew {m:6s}: {rep['count']} turns, mean {rep['error_mean']:+.4f} rad, "
+              f"rms {rep['error_rms']:.4f} rad (> 0: the ICP turned more); per turning step "
+              f"({rep['turning_steps']}) mean {rep['step_error_mean']:+.4f} rad")
     print(f"  merge: {report.merge_stats}")
     return 0
 

@@ -158,3 +158,42 @@ def test_apply_frames_equals_per_frame_apply_and_deskew():
         total["range"] += int((finite & ~rng_ok).sum())
         total["height"] += int((finite & rng_ok & ~band).sum())
     assert counts == total and counts["non_finite"] == 1 and counts["range"] > 0
+
+
+
+def test_deskewed_turning_scans_land_on_true_walls_and_stamps_are_sampling_times():
+    """lab_room, one radar, in-place turns at ~1.3 rad/s: with deskew the merged points, placed with the
+    true pose at the scan's stamp, lie on the true walls (2.3 cm mean, the radar's own noise), well below
+    the undeskewed 3.8 cm; and the simulated frames are sampled at their stamps: the merge believing
+    them 30 ms early or late (a half-period-style timing slip) is clearly worse (~3.3 cm)."""
+    from mmwave_slam.eval.odometry_drift import deskew_benefit
+    from mmwave_slam.sim.simulator import simulate
+    from mmwave_slam.sim.world import load_world
+
+    robot, world = load_robot("turtlebot3_1radar"), load_world("lab_room")
+    run = simulate(world, robot, 120.0, seed=1)
+    cfg = load_frontend_config()
+    base = deskew_benefit(run, world, robot, cfg, min_yaw_rate=0.8)
+    assert base["scans"] >= 20
+    assert base["deskew_mean"] < 0.03 and base["deskew_mean"] < 0.75 * base["raw_mean"]
+    for shift in (-0.03, 0.03):
+        moved = deskew_benefit(run, world, robot, cfg, min_yaw_rate=0.8, stamp_shift=shift)
+        assert moved["deskew_mean"] > 1.15 * base["deskew_mean"]
+
+
+def test_true_poses_oracle_and_icp_turns_modes():
+    """The oracle pose source answers with the ground truth and still feeds the wheel odometry;
+    ``icp_turns`` refuses an unknown mode."""
+    from mmwave_slam.eval.odometry_drift import TruePoses, ground_truth_at, icp_turns
+    from mmwave_slam.sim.simulator import simulate
+    from mmwave_slam.sim.world import load_world
+
+    robot = load_robot("turtlebot3_1radar")
+    run = simulate(load_world("lab_room"), robot, 3.0, seed=1)
+    odo = WheelOdometry.from_robot(robot)
+    oracle = TruePoses(run, odo)
+    fed = sum(oracle.add(e) for e in run.events if isinstance(e, WheelSpeeds))
+    assert fed == len(odo) > 50
+    np.testing.assert_allclose(oracle.pose(1.234), ground_truth_at(run, np.array([1.234]))[0])
+    with pytest.raises(ValueError, match="mode"):
+        icp_turns(run, robot, load_frontend_config(), "sideways")
