@@ -193,10 +193,17 @@ def increment_covariance(dt, w_left, w_right, wheel_radius: float, wheel_base: f
     overhead dominated); the poses are :func:`step_pose` chained from the origin, bit-identical to
     :func:`integrate`; tests/test_kinematics.py checks the covariance against step_jacobians.
     """
-    dts = np.asarray(dt, dtype=np.float64).reshape(-1).tolist()
-    wls = np.asarray(w_left, dtype=np.float64).reshape(-1).tolist()
-    wrs = np.asarray(w_right, dtype=np.float64).reshape(-1).tolist()
-    r, b = float(wheel_radius), float(wheel_base)
+    return _increment_covariance_lists(np.asarray(dt, dtype=np.float64).reshape(-1).tolist(),
+                                       np.asarray(w_left, dtype=np.float64).reshape(-1).tolist(),
+                                       np.asarray(w_right, dtype=np.float64).reshape(-1).tolist(),
+                                       float(wheel_radius), float(wheel_base), noise_density,
+                                       slip_variance, method)
+
+
+def _increment_covariance_lists(dts: list[float], wls: list[float], wrs: list[float], r: float, b: float,
+                                noise_density: float, slip_variance: float,
+                                method: Method) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`increment_covariance` on Python lists of floats (steps dt s, wheel rates rad/s)."""
     poses = [(0.0, 0.0, 0.0)]
     rates = []
     for h, wl, wr in zip(dts, wls, wrs):
@@ -316,9 +323,10 @@ class WheelOdometry:
         self._check_time(t0)
         self._check_time(t1)
         cfg = self.config
-        dt, wl, wr = self._segments(t0, t1)
-        return increment_covariance(dt, wl, wr, self.wheel_radius, self.wheel_base,
-                                    cfg.wheel_rate_noise_density, cfg.wheel_slip_variance, cfg.integrator)
+        dt, wl, wr = self._segment_lists(t0, t1)
+        return _increment_covariance_lists(dt, wl, wr, self.wheel_radius, self.wheel_base,
+                                           cfg.wheel_rate_noise_density, cfg.wheel_slip_variance,
+                                           cfg.integrator)
 
     # --- internals --------------------------------------------------------------------------
 
@@ -335,20 +343,26 @@ class WheelOdometry:
             return (wl + following[0]) / 2.0, (wr + following[1]) / 2.0
         return wl, wr
 
-    def _segments(self, t0: float, t1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Steps (dt, w_left, w_right) covering [t0, t1], split at message times."""
+    def _segment_lists(self, t0: float, t1: float) -> tuple[list[float], list[float], list[float]]:
+        """Steps (dt s, w_left, w_right rad/s) covering [t0, t1], split at message times; Python lists
+        (a call covers a few encoder steps, where numpy's per-call overhead dominated)."""
         h = self.history
         i0 = h.bisect(t0)
         i1 = max(h.bisect(t1), i0)
-        inner = h.times(i0, i1)
-        knots = np.array([t0, *inner, t1]) if t1 > t0 else np.array([t0])
-        if t1 > t0 and i1 > i0 and inner[-1] == t1:
-            knots = knots[:-1]
+        knots = [float(t0)]
+        if t1 > t0:
+            knots += h.times(i0, i1)
+            if knots[-1] != t1:
+                knots.append(float(t1))
         first, n = i0 - 1, len(h)
-        rates = [self._interval_rates(k, h.rates(k + 1) if k + 1 < n else None)
-                 for k in range(first, first + len(knots) - 1)]
-        w = np.array(rates, dtype=np.float64).reshape(-1, 2)
-        return np.diff(knots), w[:, 0], w[:, 1]
+        dt, wl, wr = [], [], []
+        for j in range(len(knots) - 1):
+            k = first + j
+            a, b = self._interval_rates(k, h.rates(k + 1) if k + 1 < n else None)
+            dt.append(knots[j + 1] - knots[j])
+            wl.append(float(a))
+            wr.append(float(b))
+        return dt, wl, wr
 
     def _require_data(self) -> None:
         if not self.history.t:

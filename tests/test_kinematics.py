@@ -281,3 +281,38 @@ def test_scalar_covariance_equals_the_jacobian_propagation(method):
         np.testing.assert_array_equal(end[:2], ref_end[:2])
         assert end[2] == pytest.approx(float(wrap_angle(ref_end[2])), abs=0.0)
         np.testing.assert_allclose(cov, ref_cov, rtol=1e-12, atol=1e-15 * np.abs(ref_cov).max())
+
+
+def _numpy_segments(odo, t0, t1):
+    """The former numpy form of WheelOdometry's step split: knots t0, message times, t1; np.diff."""
+    h = odo.history
+    i0 = h.bisect(t0)
+    i1 = max(h.bisect(t1), i0)
+    inner = h.times(i0, i1)
+    knots = np.array([t0, *inner, t1]) if t1 > t0 else np.array([t0])
+    if t1 > t0 and i1 > i0 and inner[-1] == t1:
+        knots = knots[:-1]
+    w = np.array([odo._interval_rates(k, h.rates(k + 1) if k + 1 < len(h) else None)
+                  for k in range(i0 - 1, i0 - 1 + len(knots) - 1)], dtype=np.float64).reshape(-1, 2)
+    return np.diff(knots), w[:, 0], w[:, 1]
+
+
+@pytest.mark.parametrize("hold", ["zoh", "mean"])
+def test_increment_with_covariance_list_path_is_bit_identical(hold):
+    """The list-based step split + scalar propagation equal increment_covariance on the numpy split,
+    bit for bit, for windows inside, on and past message times (incl. the max_hold tail, t0 == t1)."""
+    rng = np.random.default_rng(11)
+    cfg = KinematicsConfig(hold=hold, history_in_memory=64)     # small: older messages spill to disk
+    odo = WheelOdometry(R, B, cfg)
+    t = 1.0 + np.cumsum(rng.uniform(0.005, 0.03, 300))
+    for ti, (wl, wr) in zip(t, rng.normal(2.0, 3.0, (300, 2))):
+        assert odo.add(WheelSpeeds(float(ti), float(wl), float(wr)))
+    ends = np.concatenate([rng.uniform(t[0] + 0.1, t[-1] + cfg.max_hold, 200), t[10::11]])
+    windows = [(float(e) - 0.1, float(e)) for e in ends] + [(float(t[3]), float(t[3])), (float(t[0]), float(t[-1]))]
+    for t0, t1 in windows:
+        inc, cov = odo.increment_with_covariance(t0, t1)
+        ref_inc, ref_cov = increment_covariance(*_numpy_segments(odo, t0, t1), R, B, cfg.wheel_rate_noise_density,
+                                                cfg.wheel_slip_variance, cfg.integrator)
+        np.testing.assert_array_equal(inc, ref_inc, err_msg=f"[{t0}, {t1}]")
+        np.testing.assert_array_equal(cov, ref_cov, err_msg=f"[{t0}, {t1}]")
+    assert cov[0, 0] > 0 and abs(inc[0]) > 1.0
