@@ -193,7 +193,7 @@ class IcpOdometry:
         correspondences and the share of scan points that have one."""
         cfg = self.config
         map_xy = self.local_map.point_cloud()[:, :2]
-        tree = cKDTree(map_xy)
+        tree = cKDTree(map_xy, balanced_tree=False, compact_nodes=False)   # ~2x cheaper build, same answers
         lines = _MapLines(map_xy, tree, cfg.normal_neighbours, cfg.normal_radius, cfg.min_linearity)
         damping = np.diag(cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64))
         pose = np.array(aligned, dtype=np.float64)
