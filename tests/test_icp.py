@@ -186,3 +186,19 @@ def test_map_pose_places_the_scan_and_starts_the_next_step():
     from mmwave_slam.frontend.geometry import relative_pose
     assert np.all(np.abs(step2.delta - relative_pose(true1, true2)) < [0.02, 0.02, 0.01]), step2.delta
     assert not np.allclose(icp.pose, true2, atol=1e-9)     # no map_pose: the fused pose
+
+
+def test_unbalanced_kd_tree_gives_the_balanced_trees_result(monkeypatch):
+    """_measure builds its local-map KD-tree unbalanced (cheaper); the registration is bit for bit
+    what scipy's default (balanced, compact) tree gives."""
+    from scipy.spatial import cKDTree
+
+    import mmwave_slam.frontend.icp as icp_mod
+    true = np.array([0.20, 0.05, 0.05])
+    fast = two_step(CORNER, true, true + [0.05, -0.04, 0.02], seed=4)
+    monkeypatch.setattr(icp_mod, "cKDTree", lambda data, **_: cKDTree(data))
+    ref = two_step(CORNER, true, true + [0.05, -0.04, 0.02], seed=4)
+    assert fast.ok and fast.n_correspondences > 100
+    for name in ("delta", "covariance", "fused", "fused_covariance"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
+    assert fast.n_correspondences == ref.n_correspondences
