@@ -158,7 +158,7 @@ def add_live(sub: Sub) -> None:
             from mmwave_slam.mapping.slam_map import SlamMap
 
             cfg = load_slam_config(args.config or profile_path(robot))
-            pipe = SlamPipeline(robot, cfg, np.random.default_rng(cfg.pipeline.seed))
+            pipe = SlamPipeline(robot, cfg, np.random.default_rng(cfg.pipeline.seed), live=True)
             smap = SlamMap(cfg.mapping).attach(pipe)
         from mmwave_slam.eval.viz import open_logger
 

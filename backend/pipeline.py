@@ -4,7 +4,8 @@ The same code serves live runs and log replays. :class:`SlamPipeline` feeds each
 :class:`~mmwave_slam.backend.frontend_chain.FrontendChain` (odometry, merge, Doppler, upsampler,
 accumulation, ICP odometry -> keyframe candidates) and each candidate to :class:`GraphBackend`
 (keyframe selection, wheel + ICP factors composed over the candidates since the last keyframe,
-iSAM2 update, loop search). With ``pipeline.keyframe_lag`` = L > 0 the graph update + loop search
+iSAM2 update, loop search). On a threaded pipeline (``pipeline.keyframe_worker``: "thread", or "auto"
+and ``live``) with ``pipeline.keyframe_lag`` = L > 0 the graph update + loop search
 of each keyframe run in order on one worker thread, and a keyframe is joined at a fixed point of
 the event stream - when the L-th keyframe after it is added, or at ``finish``/``pose``/``keyframes``
 - so the results do not depend on the thread timing (the worker alone touches the graph while it
@@ -21,7 +22,7 @@ import time
 from collections import Counter, deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 from pydantic import Field
@@ -51,6 +52,10 @@ class PipelineConfig(Strict):
     seed: int = Field(0, description="seed of the run's numpy Generator (Doppler RANSAC, upsampler noise)")
     keyframe_lag: int = Field(3, ge=0, description="keyframes whose graph update + loop search may still "
                               "run on the worker thread when a new one is added (0: on the frame path)")
+    keyframe_worker: Literal["auto", "thread", "inline"] = Field(
+        "auto", description="where a keyframe's graph update + loop search run: thread = the worker "
+        "(keyframe_lag > 0), inline = on the frame path, auto = thread for a live (real-time) pipeline, "
+        "inline for a replay as fast as possible (two busy threads under one GIL cost more CPU)")
     # 64 decoded scans: a loop submap needs 2 x submap_keyframes + 1 = 13; measured: no CPU change (docs/performance.md)
     scan_cache: int = Field(64, ge=1, description="candidate scans kept decoded in RAM; the others are on disk")
     # 64 > keyframe_lag + the candidates between two keyframes; measured: docs/performance.md "Bounding the pipeline's records"
@@ -73,9 +78,12 @@ class SlamPipeline:
     """The online SLAM pipeline (see the module docstring). ``process`` never raises on bad input."""
 
     def __init__(self, robot: Robot, config: PipelineSettings | None = None,
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, live: bool = False):
         self.robot = robot
         self.config = config = config or PipelineSettings()
+        worker = config.pipeline.keyframe_worker
+        #: keyframes allowed on the worker thread (0: inline); ``live``: events arrive in real time
+        self.lag = config.pipeline.keyframe_lag if worker == "thread" or (worker == "auto" and live) else 0
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.frontend = FrontendChain(robot, config.frontend, config.backend.kinematics,
                                       config.pipeline.pose_odometry, self.rng)
@@ -232,7 +240,7 @@ class SlamPipeline:
                 cand.scan = None
                 continue
             self._keyframe_candidate[item.keyframe.key] = cand.index
-            lag = self.config.pipeline.keyframe_lag
+            lag = self.lag
             if lag == 0:
                 try:
                     upd = self.backend.update(item, cand)

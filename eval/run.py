@@ -87,7 +87,8 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
         raise ConfigError(f"{log_path}: the log names no robot; pass --robot NAME|PATH")
     if config is None:
         cfg = load_slam_config(profile_path(log.robot), overrides)
-    pipe = SlamPipeline(log.robot, cfg, np.random.default_rng(cfg.pipeline.seed))
+    # paced = as a live run sees the data: the keyframe work may use the worker thread (pipeline.keyframe_worker)
+    pipe = SlamPipeline(log.robot, cfg, np.random.default_rng(cfg.pipeline.seed), live=pace is not None)
     smap = SlamMap(cfg.mapping).attach(pipe)
     if viz is not None:
         viz.attach(pipe, smap)
@@ -135,6 +136,7 @@ def run_log(log_path: str | Path, out_dir: str | Path, robot: str | Path | Robot
         ctx.metadata["prefix_of_log_s"] = float(max_duration)
     if pace is not None:
         ctx.metadata["replay_pace"] = float(pace)
+    ctx.metadata["keyframe_worker"] = "thread" if pipe.lag else "inline"
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     save_frontend(out / CACHE_NAME, pipe.frontend.candidates, pipe.frontend.frames, ctx.scan_t, ctx.scan_odom,

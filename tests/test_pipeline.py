@@ -159,7 +159,8 @@ def test_keyframe_worker_gives_the_same_outputs_as_the_synchronous_run(tmp_path)
     original = pl.SlamPipeline._notify_poses
     for lag in (0, 1, 3):
         cfg = load_slam_config()
-        cfg = dataclasses.replace(cfg, pipeline=cfg.pipeline.model_copy(update={"keyframe_lag": lag}))
+        cfg = dataclasses.replace(cfg, pipeline=cfg.pipeline.model_copy(
+            update={"keyframe_lag": lag, "keyframe_worker": "thread"}))
         seen = notified[lag] = []
         pl.SlamPipeline._notify_poses = lambda self, poses, seen=seen: (seen.append(dict(poses)), original(self, poses))
         try:
@@ -178,3 +179,19 @@ def test_keyframe_worker_gives_the_same_outputs_as_the_synchronous_run(tmp_path)
         assert metrics[lag]["loops"] == metrics[0]["loops"]
         assert metrics[lag]["latency_ms"]["loop"]["max_ms"] == 0
     assert metrics[0]["loops"]["searches"] > 0 and metrics[0]["latency_ms"]["loop"]["max_ms"] > 0
+
+
+def test_keyframe_worker_auto_is_inline_for_a_replay_and_threaded_when_live() -> None:
+    """``keyframe_worker: auto`` (the default): a replay as fast as possible runs the keyframe work on
+    the frame path (lag 0), a live pipeline on the worker (the configured lag); "thread" / "inline" force it."""
+    from mmwave_slam.backend.pipeline import SlamPipeline
+    from mmwave_slam.configs.robot import load_robot
+    from mmwave_slam.eval.slam_config import load_slam_config
+
+    robot, cfg = load_robot("thesis_3radar"), load_slam_config()
+    assert cfg.pipeline.keyframe_worker == "auto" and cfg.pipeline.keyframe_lag == 3
+    assert SlamPipeline(robot, cfg).lag == 0
+    assert SlamPipeline(robot, cfg, live=True).lag == 3
+    for worker, lags in (("thread", (3, 3)), ("inline", (0, 0))):
+        forced = dataclasses.replace(cfg, pipeline=cfg.pipeline.model_copy(update={"keyframe_worker": worker}))
+        assert (SlamPipeline(robot, forced).lag, SlamPipeline(robot, forced, live=True).lag) == lags

@@ -212,6 +212,7 @@ def _configs():
             "reduced_graph": loaded.backend.reduced_graph.model_copy(update=kw)}))
 
     base, reduced = graph(enabled=False), graph(enabled=True, full_graph_nodes=0)
+    reduced = dataclasses.replace(reduced, pipeline=reduced.pipeline.model_copy(update={"keyframe_worker": "thread"}))
     lag0 = dataclasses.replace(reduced, pipeline=reduced.pipeline.model_copy(update={"keyframe_lag": 0}))
     return {"full": base, "reduced": reduced, "lag0": lag0, "budget": graph(enabled=True, full_graph_nodes=60)}
 
@@ -253,7 +254,7 @@ def test_pipeline_budget_switch_on_the_room(tmp_path, room_bag):
 
 
 def test_reduced_graph_accuracy_bound_and_worker_bytes(tmp_path, room_bag):
-    """The room run with the full graph, the reduced graph (lag 1) and the reduced graph at lag 0:
+    """The room run with the full graph, the reduced graph (worker thread, lag 3) and the reduced graph at lag 0:
     accuracy within the reduced graph's documented cost (< 2x the full graph's ATE), and the worker
     writes the same bytes as the synchronous run."""
     from mmwave_slam.eval.run import run_log
