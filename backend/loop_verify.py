@@ -17,26 +17,29 @@ from scipy.spatial import cKDTree
 
 from mmwave_slam.backend.config import LoopClosureConfig
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
+from mmwave_slam.backend.loop_kernels import PointGrid, evaluate, gauss_newton
 from mmwave_slam.backend.scan_view import ScanFans
 from mmwave_slam.frontend.icp import line_normals, point_to_line_covariance
 
 
 @dataclass
 class _Target:
-    """A submap prepared for registration: points (M, 2), KD-tree, line normals, on-line mask and,
-    when known, what its scans saw (``fans``, for the "visible" fitness)."""
+    """A submap prepared for registration: points (M, 2), their nearest-neighbour grid (cells of
+    ``max_correspondence``), line normals, on-line mask and, when known, what its scans saw (``fans``,
+    for the "visible" fitness)."""
 
     xy: np.ndarray
-    tree: cKDTree
+    grid: PointGrid
     normals: np.ndarray
     on_line: np.ndarray
     fans: ScanFans | None = None
 
     @classmethod
     def build(cls, xy: np.ndarray, cfg: LoopClosureConfig, fans: ScanFans | None = None) -> "_Target":
-        tree = cKDTree(xy)
-        normals, linearity = line_normals(xy, tree, xy, cfg.normal_neighbours, cfg.normal_radius)
-        return cls(xy, tree, normals, linearity >= cfg.min_linearity, fans)
+        xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+        normals, linearity = line_normals(xy, cKDTree(xy), xy, cfg.normal_neighbours, cfg.normal_radius)
+        return cls(xy, PointGrid.build(xy, cfg.max_correspondence), np.ascontiguousarray(normals),
+                   np.ascontiguousarray(linearity >= cfg.min_linearity), fans)
 
 
 def _transform(source_xy: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -46,96 +49,34 @@ def _transform(source_xy: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return np.stack([x * c - y * s + poses[:, :1], x * s + y * c + poses[:, 1:2]], axis=-1)
 
 
-def _query(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest target point of every scan point at each pose (S, 3): distance (S, N; inf beyond
-    ``gate``) and index (S, N; ``len(target.xy)`` beyond it), one KD-tree query for all poses."""
-    world = _transform(source_xy, poses)
-    dist, idx = target.tree.query(world.reshape(-1, 2), distance_upper_bound=gate)
-    return dist.reshape(world.shape[:2]), idx.reshape(world.shape[:2])
-
-
-def _residuals(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float,
-               query: tuple[np.ndarray, np.ndarray] | None = None):
-    """For each pose (S, 3): scan points in the target frame (S, N, 2), partner index, on-line mask,
-    point-to-line residual (0 off lines), per-point error (line residual, else point distance,
-    capped at the gate), found mask, partner normals (S, N, 2); ``query``: :func:`_query` at these
-    poses when already made."""
-    world = _transform(source_xy, poses)
-    dist, idx = _query(source_xy, target, poses, gate) if query is None else query
-    found = np.isfinite(dist)
-    safe = np.minimum(idx, len(target.xy) - 1)
-    line = found & target.on_line[safe]
-    normals = target.normals[safe]
-    resid = np.where(line, np.einsum("snd,snd->sn", normals, world - target.xy[safe]), 0.0)
-    err = np.where(line, np.abs(resid), np.where(found, dist, gate))
-    return world, safe, line, resid, np.minimum(err, gate), found, normals
-
-
-# Column pairs of (J_x, J_y, J_yaw, residual, 1) whose products the Gauss-Newton step sums per start:
-# the 6 distinct Hessian entries, the 3 gradient entries, the weight sum (damping) and the partner count.
-_TERM_A = np.array([0, 0, 0, 1, 1, 2, 0, 1, 2, 4, 4])
-_TERM_B = np.array([0, 1, 2, 1, 2, 2, 3, 3, 3, 4, 4])
+def _points(source_xy: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(source_xy, dtype=np.float64).reshape(-1, 2)
 
 
 def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, iterations: int,
-                  cfg: LoopClosureConfig, first: np.ndarray | None = None) -> np.ndarray:
+                  cfg: LoopClosureConfig) -> np.ndarray:
     """``iterations`` damped, Geman-McClure weighted point-to-line Gauss-Newton steps from every
-    pose (S, 3) at once; a pose stops when its step is below ``cfg.convergence`` or it has < 3 line partners.
-
-    Per step one KD-tree query for the points of all active poses; the normal equations are summed
-    per pose over the line partners only (one (starts x partners) @ (partners x 11) product), so the
-    cost is the query plus a fixed number of array operations, whatever the number of starts.
-    ``first``: the partner indices (S, N) of :func:`_query` at ``poses`` when already made."""
+    pose (S, 3) (:func:`~.loop_kernels.gauss_newton`); a pose stops when its step is below
+    ``cfg.convergence`` or it has < 3 line partners within ``max_correspondence``. Returns the poses (S, 3)."""
     poses = np.array(poses, dtype=np.float64).reshape(-1, 3)
     damping = cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64)
-    s2, n_pts, m = cfg.point_sigma ** 2, len(source_xy), len(target.xy)
-    active = np.arange(len(poses))
-    for _ in range(iterations):
-        if len(active) == 0:
-            break
-        p, s = poses[active], len(active)
-        world = _transform(source_xy, p).reshape(-1, 2)
-        if first is not None:                             # the query at the given poses (all active)
-            idx, first = first.reshape(-1), None
-        else:
-            _, idx = target.tree.query(world, distance_upper_bound=cfg.max_correspondence)
-        sel = np.flatnonzero(idx < m)
-        sel = sel[target.on_line[idx[sel]]]               # points with a partner on a line
-        j, which = idx[sel], sel // n_pts
-        pts, nrm = world[sel], target.normals[j]
-        lever = pts - p[which, :2]
-        cols = np.empty((len(sel), 5))                     # jacobian (x, y, yaw), residual, 1
-        cols[:, :2] = nrm
-        cols[:, 2] = nrm[:, 1] * lever[:, 0] - nrm[:, 0] * lever[:, 1]
-        cols[:, 3] = (nrm * (pts - target.xy[j])).sum(axis=1)
-        cols[:, 4] = 1.0
-        terms = cols[:, _TERM_A] * cols[:, _TERM_B]       # J_a J_b (6), J_a r (3), 1, 1 per point
-        terms[:, :10] *= ((s2 / (s2 + cols[:, 3] ** 2)) ** 2)[:, None]   # Geman-McClure weights
-        sums = ((which == np.arange(s)[:, None]) @ terms).T   # (11, s): summed per start
-        hess = sums[[0, 1, 2, 1, 3, 4, 2, 4, 5]].T.reshape(s, 3, 3)
-        hess[:, [0, 1, 2], [0, 1, 2]] += damping[None] * sums[9][:, None]
-        ok = sums[10] >= 3
-        hess[~ok] = np.eye(3)
-        step = -np.linalg.solve(hess, sums[6:9].T[..., None])[..., 0]
-        step[~ok] = 0.0
-        moved = p + step
-        moved[:, 2] = wrap_angle(moved[:, 2])
-        poses[active] = moved
-        active = active[ok & (np.linalg.norm(step, axis=1) >= cfg.convergence)]
+    gauss_newton(_points(source_xy), target.normals, target.on_line, *target.grid.args(), poses, int(iterations),
+                 damping, float(cfg.point_sigma ** 2), float(cfg.max_correspondence), float(cfg.convergence))
     return poses
 
 
-def _scores(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float,
-            query: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per pose (S, 3): fitness (share of points with a partner within ``gate``), RMSE (m) of their
-    errors, score (truncated mean squared error, m^2); ``query`` as for :func:`_residuals`."""
-    _, _, _, _, err, found, _ = _residuals(source_xy, target, poses, gate, query)
-    if err.shape[1] == 0:
-        return np.zeros(len(poses)), np.full(len(poses), np.nan), np.full(len(poses), gate ** 2)
-    n = found.sum(axis=1)
-    rmse = np.sqrt(np.divide((err ** 2 * found).sum(axis=1), n, out=np.full(len(poses), np.nan), where=n > 0))
-    return found.mean(axis=1), rmse, np.mean(err ** 2, axis=1)
+def _evaluate(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: float):
+    """Per pose (S, 3) (:func:`~.loop_kernels.evaluate`): distance (S, N; inf beyond ``gate``) and index
+    (S, N; ``len(target.xy)`` beyond it) of each point's nearest target point, fitness (share of points
+    with a partner within ``gate``), RMSE (m) of their errors (line residual on a line, else the
+    distance), score (truncated mean squared error, m^2)."""
+    source, poses = _points(source_xy), np.ascontiguousarray(poses, dtype=np.float64).reshape(-1, 3)
+    s, n = len(poses), len(source)
+    dist, idx = np.empty((s, n)), np.empty((s, n), dtype=np.int64)
+    fitness, rmse, score = np.empty(s), np.empty(s), np.empty(s)
+    evaluate(source, target.normals, target.on_line, *target.grid.args(), poses, float(gate),
+             dist, idx, fitness, rmse, score)
+    return dist, idx, fitness, rmse, score
 
 
 def register(source_xy: np.ndarray, target: _Target, guess, cfg: LoopClosureConfig
@@ -148,7 +89,7 @@ def register(source_xy: np.ndarray, target: _Target, guess, cfg: LoopClosureConf
     rmse of their errors in m, score = truncated mean squared error in m^2).
     """
     pose = _gauss_newton(source_xy, target, np.asarray(guess)[None], cfg.max_iterations, cfg)
-    fitness, rmse, score = _scores(source_xy, target, pose, cfg.max_correspondence)
+    _, _, fitness, rmse, score = _evaluate(source_xy, target, pose, cfg.max_correspondence)
     return pose[0], float(fitness[0]), float(rmse[0]), float(score[0])
 
 
@@ -162,23 +103,20 @@ def register_starts(source_xy: np.ndarray, target: _Target, guesses: np.ndarray,
 
 
 def _register_starts(source_xy: np.ndarray, target: _Target, guesses: np.ndarray, cfg: LoopClosureConfig):
-    """:func:`register_starts` + the :func:`_query` (distances, indices; S x N each) at the returned
-    poses. Each query serves twice: the scores of the coarse poses and the first fine step from
-    them, the scores of the final poses and the covariance of the chosen one."""
+    """:func:`register_starts` + the nearest-neighbour distances and indices (S x N each, as
+    :func:`_evaluate`) at the returned poses (the covariance of the chosen one reuses them)."""
     guesses = np.asarray(guesses, dtype=np.float64).reshape(-1, 3)
     coarse, gate = min(cfg.coarse_iterations, cfg.max_iterations), cfg.max_correspondence
     poses = _gauss_newton(source_xy, target, guesses, coarse, cfg)
-    dist, idx = _query(source_xy, target, poses, gate)
-    fitness, rmse, score = _scores(source_xy, target, poses, gate, (dist, idx))
+    dist, idx, fitness, rmse, score = _evaluate(source_xy, target, poses, gate)
     rest = cfg.max_iterations - coarse
     if rest > 0:
         others = 1 + np.argsort(score[1:], kind="stable")[: cfg.refine_starts]
         if cfg.refine_ratio is not None:       # a start this far behind is no competing solution
             others = others[score[others] <= cfg.refine_ratio * score.min()]
         fine = np.concatenate([[0], others]).astype(int)
-        poses[fine] = _gauss_newton(source_xy, target, poses[fine], rest, cfg, first=idx[fine])
-        dist[fine], idx[fine] = query = _query(source_xy, target, poses[fine], gate)
-        fitness[fine], rmse[fine], score[fine] = _scores(source_xy, target, poses[fine], gate, query)
+        poses[fine] = _gauss_newton(source_xy, target, poses[fine], rest, cfg)
+        dist[fine], idx[fine], fitness[fine], rmse[fine], score[fine] = _evaluate(source_xy, target, poses[fine], gate)
     return poses, fitness, rmse, score, (dist, idx)
 
 
@@ -186,10 +124,12 @@ def covariance(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cfg: Lo
                query: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Covariance (target frame, m^2 / rad^2) of the registered pose from the point-to-line Hessian
     of its correspondences (:func:`~mmwave_slam.frontend.icp.point_to_line_covariance`) + ``sigma_floor``;
-    ``query``: :func:`_query` at ``pose`` (1 x N each) when already made."""
-    world, idx, line, _, _, _, _ = _residuals(source_xy, target, np.asarray(pose)[None], cfg.max_correspondence,
-                                              query)
-    world, idx, line = world[0], idx[0], line[0]
+    ``query``: the (distances, indices) of :func:`_evaluate` at ``pose`` (1 x N each) when already made."""
+    pose = np.asarray(pose, dtype=np.float64)
+    world = _transform(_points(source_xy), pose[None])[0]
+    idx = (target.grid.query(world, cfg.max_correspondence) if query is None else (query[0][0], query[1][0]))[1]
+    line = idx < len(target.xy)
+    line[line] = target.on_line[idx[line]]
     floor = np.diag(np.square(cfg.sigma_floor))
     if line.sum() < 3:
         return np.diag(cfg.max_variance) + floor
@@ -262,10 +202,10 @@ def visible_fitness(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cf
     seen up to their hits + ``max_correspondence``) that have a partner within ``max_correspondence``,
     and the share of all points inside that view. A query point the submap could not have seen
     (beyond its walls, outside its field of view: a corridor driven the other way) does not count."""
-    world = _transform(source_xy, np.asarray(pose, dtype=np.float64)[None])[0]
+    world = _transform(_points(source_xy), np.asarray(pose, dtype=np.float64)[None])[0]
     if len(world) == 0:
         return 0.0, 0.0
-    dist, _ = target.tree.query(world, distance_upper_bound=cfg.max_correspondence)
+    dist, _ = target.grid.query(world, cfg.max_correspondence)
     seen = target.fans.covers(world, cfg.view_beam_gap, cfg.max_correspondence) | np.isfinite(dist)
     return float(np.isfinite(dist[seen]).mean()) if seen.any() else 0.0, float(seen.mean())
 

@@ -1,0 +1,206 @@
+"""Compiled kernels of loop verification: nearest neighbours on a uniform grid, point-to-line
+Gauss-Newton from several starts, and the fitness / RMSE / score of a registration.
+
+A loop submap holds a few hundred points and a query cloud ~150; the registration asks for the
+nearest submap point of every query point tens of times per start. :class:`PointGrid` answers that
+with a uniform grid whose cells are at least the correspondence gate wide, so the nearest point
+within the gate lies in the 3 x 3 cells around a query (the same answer as a KD-tree: the closest
+point at a distance below the gate, checked against ``scipy.spatial.cKDTree`` in the tests). The
+loops over starts, iterations and points run as :func:`mmwave_slam.jit.kernel` functions.
+
+All points are planar (x m, y m); poses are (x m, y m, yaw rad) of the query cloud in the submap's
+frame. A query point that is not finite has no neighbour; a submap point that is not finite is nobody's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mmwave_slam.jit import kernel
+
+#: A grid has at most this many cells per submap point (+ 4096): a wide sparse submap gets larger cells.
+_CELLS_PER_POINT = 16
+
+
+@dataclass
+class PointGrid:
+    """Points (M, 2) binned on a grid of ``cell`` m squares from ``origin`` (2,), ``shape`` (nx, ny):
+    the points of cell (i, j) are ``order[start[i * ny + j]:start[i * ny + j + 1]]`` (ascending)."""
+
+    xy: np.ndarray
+    origin: np.ndarray
+    cell: float
+    shape: tuple[int, int]
+    start: np.ndarray
+    order: np.ndarray
+
+    @classmethod
+    def build(cls, xy: np.ndarray, cell: float) -> "PointGrid":
+        """Grid of ``xy`` (M, 2) with cells of at least ``cell`` m (> 0; larger when the points are
+        spread so wide that more than 16 cells per point + 4096 would be needed). Queries with a gate
+        up to ``cell`` look at 3 x 3 cells."""
+        if not cell > 0:
+            raise ValueError(f"grid cell must be > 0 m, got {cell}")
+        xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
+        finite = np.flatnonzero(np.isfinite(xy).all(axis=1))
+        if len(finite) == 0:
+            return cls(xy, np.zeros(2), float(cell), (1, 1), np.zeros(2, dtype=np.int64), np.zeros(0, dtype=np.int64))
+        lo, hi = xy[finite].min(axis=0), xy[finite].max(axis=0)
+        limit = _CELLS_PER_POINT * len(finite) + 4096
+        cell = float(cell) * (1.0 + 1e-6)     # a hair wider than asked: rounding never moves a partner 2 cells off
+        while (np.floor((hi - lo) / cell) + 1).prod() > limit:      # a wide sparse cloud: larger cells
+            cell *= 1.5
+        nx, ny = (int(v) + 1 for v in np.floor((hi - lo) / cell))
+        ij = np.minimum(np.floor((xy[finite] - lo) / cell).astype(np.int64), [nx - 1, ny - 1])
+        code = ij[:, 0] * ny + ij[:, 1]
+        order = finite[np.argsort(code, kind="stable")]
+        start = np.zeros(nx * ny + 1, dtype=np.int64)
+        np.cumsum(np.bincount(code, minlength=nx * ny), out=start[1:])
+        return cls(xy, lo, float(cell), (nx, ny), start, order)
+
+    def query(self, points: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest grid point of each of ``points`` (N, 2) closer than ``gate`` m: distance (N,; inf
+        when none) and index (N,; ``len(self.xy)`` when none), as ``cKDTree.query(distance_upper_bound)``."""
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+        dist, idx = np.empty(len(points)), np.empty(len(points), dtype=np.int64)
+        _nearest_all(points, self.xy, self.origin, self.cell, self.shape[0], self.shape[1], self.start,
+                     self.order, gate, dist, idx)
+        return dist, idx
+
+    def args(self):
+        """The grid's arrays as the kernels take them."""
+        return self.xy, self.origin, self.cell, self.shape[0], self.shape[1], self.start, self.order
+
+
+@kernel
+def _nearest(px, py, xy, origin, cell, nx, ny, start, order, gate):
+    """Index of the point of ``xy`` nearest to (px, py) at a distance below ``gate`` (-1: none) and
+    its squared distance."""
+    best, best_d2 = -1, gate * gate
+    if not (math.isfinite(px) and math.isfinite(py)):
+        return best, best_d2
+    reach = int(math.ceil(gate / cell))
+    fx, fy = (px - origin[0]) / cell, (py - origin[1]) / cell
+    if fx < -reach - 1.0 or fy < -reach - 1.0 or fx > nx + reach or fy > ny + reach:
+        return best, best_d2
+    cx, cy = int(math.floor(fx)), int(math.floor(fy))
+    for i in range(max(cx - reach, 0), min(cx + reach, nx - 1) + 1):
+        for j in range(max(cy - reach, 0), min(cy + reach, ny - 1) + 1):
+            c = i * ny + j
+            for k in range(start[c], start[c + 1]):
+                q = order[k]
+                dx, dy = px - xy[q, 0], py - xy[q, 1]
+                d2 = dx * dx + dy * dy
+                if d2 < best_d2 or (d2 == best_d2 and best >= 0 and q < best):
+                    best, best_d2 = q, d2
+    return best, best_d2
+
+
+@kernel
+def _nearest_all(points, xy, origin, cell, nx, ny, start, order, gate, dist, idx):
+    """:func:`_nearest` of every row of ``points`` into ``dist`` (inf: none) and ``idx`` (len(xy): none)."""
+    for n in range(len(points)):
+        q, d2 = _nearest(points[n, 0], points[n, 1], xy, origin, cell, nx, ny, start, order, gate)
+        dist[n] = math.sqrt(d2) if q >= 0 else np.inf
+        idx[n] = q if q >= 0 else len(xy)
+
+
+@kernel
+def _wrap(a):
+    """Angle (rad) wrapped to [-pi, pi), as :func:`~mmwave_slam.frontend.geometry.wrap_angle`."""
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@kernel
+def gauss_newton(source, normals, on_line, xy, origin, cell, nx, ny, start, order, poses, iterations,
+                 damping, s2, gate, convergence):
+    """Damped, Geman-McClure weighted point-to-line Gauss-Newton of ``source`` (N, 2) onto the grid's
+    points from every row of ``poses`` (S, 3), in place: at most ``iterations`` steps per start; a start
+    stops when its step (norm of dx, dy, dyaw) is below ``convergence`` or it has < 3 partners on a line
+    (``on_line``, with unit ``normals`` (M, 2)) within ``gate`` m. Weights s2 / (s2 + r^2) squared
+    (``s2`` = point sigma^2, m^2, r the point-to-line residual); the diagonal of the normal equations is
+    raised by ``damping`` (3,) x the weight sum, so directions no line constrains stay where they are."""
+    for s in range(len(poses)):
+        x, y, yaw = poses[s, 0], poses[s, 1], poses[s, 2]
+        for _ in range(iterations):
+            c, sn = math.cos(yaw), math.sin(yaw)
+            h00 = h01 = h02 = h11 = h12 = h22 = g0 = g1 = g2 = wsum = 0.0
+            count = 0
+            for n in range(len(source)):
+                wx = source[n, 0] * c - source[n, 1] * sn + x
+                wy = source[n, 0] * sn + source[n, 1] * c + y
+                j, _ = _nearest(wx, wy, xy, origin, cell, nx, ny, start, order, gate)
+                if j < 0 or not on_line[j]:
+                    continue
+                a0, a1 = normals[j, 0], normals[j, 1]
+                a2 = a1 * (wx - x) - a0 * (wy - y)
+                r = a0 * (wx - xy[j, 0]) + a1 * (wy - xy[j, 1])
+                w = (s2 / (s2 + r * r)) ** 2
+                h00 += w * a0 * a0
+                h01 += w * a0 * a1
+                h02 += w * a0 * a2
+                h11 += w * a1 * a1
+                h12 += w * a1 * a2
+                h22 += w * a2 * a2
+                g0 += w * a0 * r
+                g1 += w * a1 * r
+                g2 += w * a2 * r
+                wsum += w
+                count += 1
+            if count < 3:
+                yaw = _wrap(yaw)
+                break
+            h00 += damping[0] * wsum
+            h11 += damping[1] * wsum
+            h22 += damping[2] * wsum
+            # Cholesky of the (positive definite) normal matrix, then step = -H^-1 g
+            l00 = math.sqrt(h00)
+            l10, l20 = h01 / l00, h02 / l00
+            l11 = math.sqrt(h11 - l10 * l10)
+            l21 = (h12 - l20 * l10) / l11
+            l22 = math.sqrt(h22 - l20 * l20 - l21 * l21)
+            z0 = g0 / l00
+            z1 = (g1 - l10 * z0) / l11
+            z2 = (g2 - l20 * z0 - l21 * z1) / l22
+            d2 = -z2 / l22
+            d1 = -(z1 + l21 * d2) / l11
+            d0 = -(z0 + l10 * d1 + l20 * d2) / l00
+            x, y, yaw = x + d0, y + d1, _wrap(yaw + d2)
+            if math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < convergence:
+                break
+        poses[s, 0], poses[s, 1], poses[s, 2] = x, y, yaw
+
+
+@kernel
+def evaluate(source, normals, on_line, xy, origin, cell, nx, ny, start, order, poses, gate,
+             dist, idx, fitness, rmse, score):
+    """Per pose (S, 3) of ``source`` (N, 2): the nearest grid point within ``gate`` of each point
+    (``dist`` (S, N), inf when none; ``idx`` (S, N), len(xy) when none), the ``fitness`` (share of points
+    with one), ``rmse`` (m) of their errors (point-to-line residual on a line, else the distance; NaN
+    without partners) and ``score`` (mean over all points of the squared error, gate^2 without a
+    partner; gate^2 for an empty ``source``), written into the given arrays."""
+    m = len(xy)
+    for s in range(len(poses)):
+        c, sn = math.cos(poses[s, 2]), math.sin(poses[s, 2])
+        found, sq_found, sq_all = 0, 0.0, 0.0
+        for n in range(len(source)):
+            wx = source[n, 0] * c - source[n, 1] * sn + poses[s, 0]
+            wy = source[n, 0] * sn + source[n, 1] * c + poses[s, 1]
+            j, d2 = _nearest(wx, wy, xy, origin, cell, nx, ny, start, order, gate)
+            if j < 0:
+                dist[s, n], idx[s, n] = np.inf, m
+                sq_all += gate * gate
+                continue
+            d = math.sqrt(d2)
+            dist[s, n], idx[s, n] = d, j
+            err = abs(normals[j, 0] * (wx - xy[j, 0]) + normals[j, 1] * (wy - xy[j, 1])) if on_line[j] else d
+            err = min(err, gate)
+            found += 1
+            sq_found += err * err
+            sq_all += err * err
+        fitness[s] = found / len(source) if len(source) else 0.0
+        rmse[s] = math.sqrt(sq_found / found) if found else np.nan
+        score[s] = sq_all / len(source) if len(source) else gate * gate
