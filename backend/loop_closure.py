@@ -33,6 +33,7 @@ from mmwave_slam.backend.config import LoopClosureConfig
 from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph
 from mmwave_slam.backend.keyframes import Keyframe
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
+from mmwave_slam.backend.loop_kernels import warm_up
 from mmwave_slam.backend.loop_verify import _Target, join_clouds, verify
 from mmwave_slam.backend.place_recognition import PlaceDatabase
 from mmwave_slam.backend.scan_view import ScanFans
@@ -90,6 +91,8 @@ class LoopCloser:
         self._next_search = 0
         #: planar points (N, 2) of a keyframe whose ``xy`` was released (set by the pipeline's store)
         self.stored_xy: Callable[[int], np.ndarray] | None = None
+        if cfg.enabled:
+            warm_up()     # load the compiled verification kernels now, not in the first search
 
     def keyframe_xy(self, key: int) -> np.ndarray:
         """Planar points (N, 2) of keyframe ``key`` in its frame: its ``xy``, else from ``stored_xy``."""

@@ -1,5 +1,6 @@
 """Compiled kernels of loop verification: nearest neighbours on a uniform grid, point-to-line
-Gauss-Newton from several starts, and the fitness / RMSE / score of a registration.
+Gauss-Newton from several starts, the fitness / RMSE / score of a registration, and the voxel
+thinning of the clouds it registers.
 
 A loop submap holds a few hundred points and a query cloud ~150; the registration asks for the
 nearest submap point of every query point tens of times per start. :class:`PointGrid` answers that
@@ -204,3 +205,50 @@ def evaluate(source, normals, on_line, xy, origin, cell, nx, ny, start, order, p
         fitness[s] = found / len(source) if len(source) else 0.0
         rmse[s] = math.sqrt(sq_found / found) if found else np.nan
         score[s] = sq_all / len(source) if len(source) else gate * gate
+
+
+@kernel
+def voxel_means(xy, voxel):
+    """One point (the mean, summed in input order) per occupied ``voxel`` x ``voxel`` m cell of the
+    finite points ``xy`` (N, 2), cells in row-major order of (floor(x / voxel), floor(y / voxel))."""
+    n = len(xy)
+    cx, cy = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    for i in range(n):
+        cx[i], cy[i] = int(math.floor(xy[i, 0] / voxel)), int(math.floor(xy[i, 1] / voxel))
+    code = (cx - cx.min()) * (cy.max() - cy.min() + 1) + (cy - cy.min())
+    order = np.argsort(code)                      # any order within a cell: sums run in input order
+    cell = np.empty(n, dtype=np.int64)            # cell number of each point, cells in code order
+    k = -1
+    for r in range(n):
+        if r == 0 or code[order[r]] != code[order[r - 1]]:
+            k += 1
+        cell[order[r]] = k
+    sums, counts = np.zeros((k + 1, 2)), np.zeros(k + 1)
+    for i in range(n):
+        sums[cell[i], 0] += xy[i, 0]
+        sums[cell[i], 1] += xy[i, 1]
+        counts[cell[i]] += 1.0
+    for c in range(k + 1):
+        sums[c, 0] /= counts[c]
+        sums[c, 1] /= counts[c]
+    return sums
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Run every kernel once on a few points, so that loading their compiled code (and numba's first
+    dispatch, ~0.3 s CPU once per process) happens now, at set-up, not in the first loop search."""
+    global _warm
+    if _warm:
+        return
+    xy = np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.3, 0.0]])
+    grid = PointGrid.build(xy, 0.3)
+    grid.query(xy, 0.3)
+    normals, on_line, poses = np.tile([0.0, 1.0], (4, 1)), np.ones(4, dtype=bool), np.zeros((1, 3))
+    gauss_newton(xy, normals, on_line, *grid.args(), poses, 1, np.ones(3), 0.0025, 0.3, 1e-4)
+    evaluate(xy, normals, on_line, *grid.args(), poses, 0.3, np.empty((1, 4)), np.empty((1, 4), dtype=np.int64),
+             np.empty(1), np.empty(1), np.empty(1))
+    voxel_means(xy, 0.1)
+    _warm = True

@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from mmwave_slam.backend.config import LoopClosureConfig
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
-from mmwave_slam.backend.loop_kernels import PointGrid, evaluate, gauss_newton
+from mmwave_slam.backend.loop_kernels import PointGrid, evaluate, gauss_newton, voxel_means
 from mmwave_slam.backend.scan_view import ScanFans
 from mmwave_slam.frontend.icp import line_normals, point_to_line_covariance
 
@@ -211,15 +211,14 @@ def visible_fitness(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cf
 
 
 def downsample(xy: np.ndarray, voxel: float) -> np.ndarray:
-    """One point (the mean) per occupied ``voxel`` x ``voxel`` m cell (cells in row-major order)."""
+    """One point (the mean) per occupied ``voxel`` x ``voxel`` m cell (cells in row-major order) of the
+    finite points ``xy`` (N, 2) (:func:`~.loop_kernels.voxel_means`)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     if len(xy) == 0:
         return xy
-    cells = np.floor(xy / voxel).astype(np.int64)
-    cells -= cells.min(axis=0)
-    code = cells[:, 0] * (int(cells[:, 1].max()) + 1) + cells[:, 1]
-    _, inverse, counts = np.unique(code, return_inverse=True, return_counts=True)
-    sums = np.column_stack([np.bincount(inverse, xy[:, 0], len(counts)), np.bincount(inverse, xy[:, 1], len(counts))])
-    return sums / counts[:, None]
+    if not np.isfinite(xy).all():
+        raise ValueError("downsample needs finite points")
+    return voxel_means(np.ascontiguousarray(xy), float(voxel))
 
 
 def join_clouds(ref, poses, clouds: list[np.ndarray], voxel: float) -> np.ndarray:
