@@ -216,13 +216,27 @@ def voxel_means(xy, voxel):
     for i in range(n):
         cx[i], cy[i] = int(math.floor(xy[i, 0] / voxel)), int(math.floor(xy[i, 1] / voxel))
     code = (cx - cx.min()) * (cy.max() - cy.min() + 1) + (cy - cy.min())
-    order = np.argsort(code)                      # any order within a cell: sums run in input order
     cell = np.empty(n, dtype=np.int64)            # cell number of each point, cells in code order
-    k = -1
-    for r in range(n):
-        if r == 0 or code[order[r]] != code[order[r - 1]]:
-            k += 1
-        cell[order[r]] = k
+    span = code.max() + 1
+    if span <= 16 * n + 4096:                     # compact cloud: number the occupied codes in one sweep
+        number = np.zeros(span, dtype=np.int64)
+        for i in range(n):
+            number[code[i]] = 1
+        k = 0
+        for c in range(span):
+            if number[c]:
+                number[c] = k
+                k += 1
+        for i in range(n):
+            cell[i] = number[code[i]]
+        k -= 1
+    else:                                         # sparse: sort (any order within a cell: sums run in input order)
+        order = np.argsort(code)
+        k = -1
+        for r in range(n):
+            if r == 0 or code[order[r]] != code[order[r - 1]]:
+                k += 1
+            cell[order[r]] = k
     sums, counts = np.zeros((k + 1, 2)), np.zeros(k + 1)
     for i in range(n):
         sums[cell[i], 0] += xy[i, 0]

@@ -10,9 +10,12 @@ the pose estimate, so a revisit is found however far the estimate has drifted.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from mmwave_slam.jit import kernel
 
 
 @dataclass(frozen=True)
@@ -52,22 +55,43 @@ def shifted_distance(query: np.ndarray, entries: np.ndarray) -> tuple[np.ndarray
     """Scan-context distance of ``query`` (R, S) to each of ``entries`` (M, R, S) over all column
     shifts: the mean over columns non-empty in both of 1 - cosine similarity (1 when none are).
 
-    Returns the best distance (M,) and the best shift (M,) in sectors: ``query`` rolled by
-    ``shift`` columns matches the entry, i.e. the query frame is turned by ``+shift`` sectors
-    (CCW) in the entry's frame.
+    Returns the best distance (M,) and the best shift (M,) in sectors (the first of equal ones):
+    ``query`` rolled by ``shift`` columns matches the entry, i.e. the query frame is turned by
+    ``+shift`` sectors (CCW) in the entry's frame.
     """
-    sectors = query.shape[1]
-    idx = (np.arange(sectors)[None, :] - np.arange(sectors)[:, None]) % sectors  # (shift, column)
-    rolled = query[:, idx].transpose(1, 0, 2)                                     # (shift, R, S)
-    qn = np.linalg.norm(rolled, axis=1)                                           # (shift, S)
-    en = np.linalg.norm(entries, axis=1)                                          # (M, S)
-    dot = np.einsum("hrs,mrs->mhs", rolled, entries)                              # (M, shift, S)
-    both = (qn[None] > 0) & (en[:, None] > 0)
-    cos = np.divide(dot, qn[None] * en[:, None], out=np.zeros_like(dot), where=both)
-    n = both.sum(axis=2)
-    dist = np.where(n > 0, 1.0 - (cos * both).sum(axis=2) / np.maximum(n, 1), 1.0)
-    best = np.argmin(dist, axis=1)
-    return dist[np.arange(len(entries)), best], best
+    query = np.ascontiguousarray(query, dtype=np.float64)
+    entries = np.ascontiguousarray(entries, dtype=np.float64).reshape(-1, *query.shape)
+    dist, shift = np.empty(len(entries)), np.empty(len(entries), dtype=np.int64)
+    _shifted_distance(query, entries, dist, shift)
+    return dist, shift
+
+
+@kernel
+def _shifted_distance(query, entries, dist, shift):
+    """:func:`shifted_distance` into ``dist`` and ``shift`` (M,)."""
+    rings, sectors = query.shape
+    qn, en = np.empty(sectors), np.empty(sectors)     # column norms of the query and of one entry
+    for c in range(sectors):
+        qn[c] = math.sqrt(np.sum(query[:, c] ** 2))
+    for m in range(len(entries)):
+        e = entries[m]
+        for c in range(sectors):
+            en[c] = math.sqrt(np.sum(e[:, c] ** 2))
+        best, best_shift = np.inf, 0
+        for h in range(sectors):                 # query column (c - h) mod S meets entry column c
+            total, both = 0.0, 0
+            for c in range(sectors):
+                q = (c - h) % sectors
+                if qn[q] > 0 and en[c] > 0:
+                    dot = 0.0
+                    for r in range(rings):
+                        dot += query[r, q] * e[r, c]
+                    total += dot / (qn[q] * en[c])
+                    both += 1
+            d = 1.0 - total / both if both > 0 else 1.0
+            if d < best:
+                best, best_shift = d, h
+        dist[m], shift[m] = best, best_shift
 
 
 class PlaceDatabase:
@@ -80,6 +104,7 @@ class PlaceDatabase:
             raise ValueError(f"scan context needs rings >= 2, sectors >= 4, max_radius > 0; got "
                              f"{rings}, {sectors}, {max_radius}")
         self.rings, self.sectors, self.max_radius = rings, sectors, max_radius
+        shifted_distance(np.ones((rings, sectors)), np.ones((1, rings, sectors)))   # load the kernel now, not at a query
         self._keys: list[int] = []
         self._desc: list[np.ndarray] = []
         # keys and ring keys as arrays, valid in the first len(self) rows (grown by doubling: a query
