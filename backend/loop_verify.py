@@ -24,8 +24,8 @@ from mmwave_slam.frontend.icp import line_normals, point_to_line_covariance
 
 @dataclass
 class _Target:
-    """A submap prepared for registration: points (M, 2), their nearest-neighbour grid (cells of
-    ``max_correspondence``), line normals, on-line mask and, when known, what its scans saw (``fans``,
+    """A submap prepared for registration: points (M, 2), their nearest-neighbour grid (for queries
+    within ``max_correspondence``), line normals, on-line mask and, when known, what its scans saw (``fans``,
     for the "visible" fitness)."""
 
     xy: np.ndarray
@@ -60,8 +60,9 @@ def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, ite
     ``cfg.convergence`` or it has < 3 line partners within ``max_correspondence``. Returns the poses (S, 3)."""
     poses = np.array(poses, dtype=np.float64).reshape(-1, 3)
     damping = cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64)
-    gauss_newton(_points(source_xy), target.normals, target.on_line, *target.grid.args(), poses, int(iterations),
-                 damping, float(cfg.point_sigma ** 2), float(cfg.max_correspondence), float(cfg.convergence))
+    gate = float(cfg.max_correspondence)
+    gauss_newton(_points(source_xy), target.xy, target.normals, target.on_line, *target.grid.args(gate), poses,
+                 int(iterations), damping, float(cfg.point_sigma ** 2), gate, float(cfg.convergence))
     return poses
 
 
@@ -74,7 +75,7 @@ def _evaluate(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: f
     s, n = len(poses), len(source)
     dist, idx = np.empty((s, n)), np.empty((s, n), dtype=np.int64)
     fitness, rmse, score = np.empty(s), np.empty(s), np.empty(s)
-    evaluate(source, target.normals, target.on_line, *target.grid.args(), poses, float(gate),
+    evaluate(source, target.xy, target.normals, target.on_line, *target.grid.args(gate), poses, float(gate),
              dist, idx, fitness, rmse, score)
     return dist, idx, fitness, rmse, score
 
