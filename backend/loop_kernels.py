@@ -30,8 +30,8 @@ _CELLS_PER_POINT = 16
 class PointGrid:
     """Points ``xy`` (M, 2) on a grid of ``cell`` m squares from ``origin`` (2,), ``shape`` (nx, ny),
     that covers them and ``gate`` m around. Cell c = i * ny + j lists every point within ``gate`` of
-    its square (entries ``start[c]:start[c + 1]`` of ``members``, ascending, with their coordinates in
-    ``member_xy``), so the nearest point within ``gate`` of any spot in the cell is among them."""
+    its square (entries ``start[c]:start[c + 1]`` of ``members``, ascending), so the nearest point within
+    ``gate`` of any spot in the cell is among them."""
 
     xy: np.ndarray
     gate: float
@@ -40,13 +40,12 @@ class PointGrid:
     shape: tuple[int, int]
     start: np.ndarray
     members: np.ndarray
-    member_xy: np.ndarray
 
     @classmethod
     def build(cls, xy: np.ndarray, gate: float) -> "PointGrid":
         """Grid of ``xy`` (M, 2) for queries up to ``gate`` m (> 0): cells of ``gate`` (larger when the
         points are spread so wide that more than 16 cells per point + 4096 would be needed). Each point
-        is listed in the ~12 cells it is within ``gate`` of (~0.3 KiB per point with its coordinates)."""
+        is listed in the ~12 cells it is within ``gate`` of (~50 bytes per point)."""
         if not gate > 0:
             raise ValueError(f"grid gate must be > 0 m, got {gate}")
         xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
@@ -54,7 +53,7 @@ class PointGrid:
         cell = _cell_size(xy, float(gate), origin, shape)
         start = np.zeros(shape[0] * shape[1] + 1, dtype=np.int64)
         members = _cell_members(xy, origin, cell, shape[0], shape[1], float(gate) * (1.0 + 1e-6), start)
-        return cls(xy, float(gate), origin, cell, (int(shape[0]), int(shape[1])), start, members, _rows(xy, members))
+        return cls(xy, float(gate), origin, cell, (int(shape[0]), int(shape[1])), start, members)
 
     def query(self, points: np.ndarray, gate: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Nearest grid point of each of ``points`` (N, 2) closer than ``gate`` m (default and at most
@@ -69,7 +68,7 @@ class PointGrid:
     def args(self, gate: float):
         """The grid's arrays as the kernels take them, for queries within ``gate`` m (at most the grid's)."""
         self._check(gate)
-        return self.origin, self.cell, self.shape[0], self.shape[1], self.start, self.members, self.member_xy
+        return self.origin, self.cell, self.shape[0], self.shape[1], self.start, self.members, self.xy
 
     def _check(self, gate: float) -> float:
         if not 0 < gate <= self.gate:
@@ -103,12 +102,12 @@ def _cell_size(xy, gate, origin, shape):
 def _cell_members(xy, origin, cell, nx, ny, reach, start):
     """The finite points of ``xy`` within ``reach`` m of each cell's square, cell after cell, each cell's
     ascending (returned); ``start`` (nx * ny + 1, zeros) is set to where each cell's begin."""
-    members, used = np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64)
+    members, used = np.empty(0, dtype=np.int32), np.empty(0, dtype=np.int64)
     for fill in range(2):                  # count, then write
         if fill:
             for c in range(nx * ny):
                 start[c + 1] += start[c]
-            members = np.empty(start[-1], dtype=np.int64)
+            members = np.empty(start[-1], dtype=np.int32)
             used = start[:-1].copy()
         for q in range(len(xy)):
             px, py = xy[q, 0], xy[q, 1]
@@ -132,16 +131,7 @@ def _cell_members(xy, origin, cell, nx, ny, reach, start):
 
 
 @kernel
-def _rows(xy, rows):
-    """``xy[rows]`` (len(rows), 2)."""
-    out = np.empty((len(rows), 2))
-    for k in range(len(rows)):
-        out[k, 0], out[k, 1] = xy[rows[k], 0], xy[rows[k], 1]
-    return out
-
-
-@kernel
-def _nearest(px, py, origin, cell, nx, ny, start, members, member_xy, gate):
+def _nearest(px, py, origin, cell, nx, ny, start, members, xy, gate):
     """Index of the grid point nearest to (px, py) at a distance below ``gate`` (-1: none; the lowest
     index of equally near ones) and its squared distance."""
     best, best_d2 = -1, gate * gate
@@ -150,18 +140,19 @@ def _nearest(px, py, origin, cell, nx, ny, start, members, member_xy, gate):
         return best, best_d2
     c = int(fx) * ny + int(fy)
     for k in range(start[c], start[c + 1]):
-        dx, dy = px - member_xy[k, 0], py - member_xy[k, 1]
+        q = members[k]
+        dx, dy = px - xy[q, 0], py - xy[q, 1]
         d2 = dx * dx + dy * dy
         if d2 < best_d2:
-            best, best_d2 = members[k], d2
+            best, best_d2 = q, d2
     return best, best_d2
 
 
 @kernel
-def _nearest_all(points, origin, cell, nx, ny, start, members, member_xy, gate, m, dist, idx):
+def _nearest_all(points, origin, cell, nx, ny, start, members, xy, gate, m, dist, idx):
     """:func:`_nearest` of every row of ``points`` into ``dist`` (inf: none) and ``idx`` (``m``: none)."""
     for n in range(len(points)):
-        q, d2 = _nearest(points[n, 0], points[n, 1], origin, cell, nx, ny, start, members, member_xy, gate)
+        q, d2 = _nearest(points[n, 0], points[n, 1], origin, cell, nx, ny, start, members, xy, gate)
         dist[n] = math.sqrt(d2) if q >= 0 else np.inf
         idx[n] = q if q >= 0 else m
 
@@ -173,7 +164,7 @@ def _wrap(a):
 
 
 @kernel
-def gauss_newton(source, xy, normals, on_line, origin, cell, nx, ny, start, members, member_xy, poses, iterations,
+def gauss_newton(source, xy, normals, on_line, origin, cell, nx, ny, start, members, grid_xy, poses, iterations,
                  damping, s2, gate, convergence):
     """Damped, Geman-McClure weighted point-to-line Gauss-Newton of ``source`` (N, 2) onto ``xy`` (M, 2,
     on the grid) from every row of ``poses`` (S, 3), in place: at most ``iterations`` steps per start; a start
@@ -190,7 +181,7 @@ def gauss_newton(source, xy, normals, on_line, origin, cell, nx, ny, start, memb
             for n in range(len(source)):
                 wx = source[n, 0] * c - source[n, 1] * sn + x
                 wy = source[n, 0] * sn + source[n, 1] * c + y
-                j, _ = _nearest(wx, wy, origin, cell, nx, ny, start, members, member_xy, gate)
+                j, _ = _nearest(wx, wy, origin, cell, nx, ny, start, members, grid_xy, gate)
                 if j < 0 or not on_line[j]:
                     continue
                 a0, a1 = normals[j, 0], normals[j, 1]
@@ -233,7 +224,7 @@ def gauss_newton(source, xy, normals, on_line, origin, cell, nx, ny, start, memb
 
 
 @kernel
-def evaluate(source, xy, normals, on_line, origin, cell, nx, ny, start, members, member_xy, poses, gate,
+def evaluate(source, xy, normals, on_line, origin, cell, nx, ny, start, members, grid_xy, poses, gate,
              dist, idx, fitness, rmse, score):
     """Per pose (S, 3) of ``source`` (N, 2): the nearest grid point within ``gate`` of each point
     (``dist`` (S, N), inf when none; ``idx`` (S, N), len(xy) when none), the ``fitness`` (share of points
@@ -247,7 +238,7 @@ def evaluate(source, xy, normals, on_line, origin, cell, nx, ny, start, members,
         for n in range(len(source)):
             wx = source[n, 0] * c - source[n, 1] * sn + poses[s, 0]
             wy = source[n, 0] * sn + source[n, 1] * c + poses[s, 1]
-            j, d2 = _nearest(wx, wy, origin, cell, nx, ny, start, members, member_xy, gate)
+            j, d2 = _nearest(wx, wy, origin, cell, nx, ny, start, members, grid_xy, gate)
             if j < 0:
                 dist[s, n], idx[s, n] = np.inf, m
                 sq_all += gate * gate
