@@ -45,7 +45,7 @@ class PointGrid:
     def build(cls, xy: np.ndarray, gate: float) -> "PointGrid":
         """Grid of ``xy`` (M, 2) for queries up to ``gate`` m (> 0): cells of ``gate`` (larger when the
         points are spread so wide that more than 16 cells per point + 4096 would be needed). Each point
-        is listed in the ~12 cells it is within ``gate`` of (~50 bytes per point)."""
+        is listed in the ~12 cells it is within ``gate`` of (45-90 bytes per point on the loop submaps)."""
         if not gate > 0:
             raise ValueError(f"grid gate must be > 0 m, got {gate}")
         xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
