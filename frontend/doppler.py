@@ -14,13 +14,16 @@ A static point seen in direction ``d`` (unit vector radar -> point) has the radi
   (:func:`flag_moving` sets ``MergedScan.moving``; :attr:`DopplerFit.moving` for frames).
 
 A solve is refused (``params is None`` and a ``reason``) with too few valid points, a degenerate
-angular spread, or too small a consensus. All randomness comes from the generator passed in.
+angular spread, or too small a consensus. All randomness comes from the generator passed in. The
+solver itself (:class:`DopplerFit`, :func:`robust_linear_fit`, :func:`normal_solve`) lives in
+``frontend/doppler_fit.py``; per-point loops here (directions, design rows, gates) are compiled kernels
+(``mmwave_slam.jit``), and :class:`ScanEgoMotion` keeps what is fixed per radar (lever arms, gates).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Sequence
 
 import numpy as np
@@ -28,199 +31,37 @@ import numpy as np
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import DopplerConfig
 from mmwave_slam.frontend.scan import MergedScan
+from mmwave_slam.frontend.doppler_fit import (DopplerFit, _minimal_solves, _refuse, _spread,  # noqa: F401 (re-exported)
+                                              normal_solve, robust_linear_fit)
 from mmwave_slam.io.events import DOPPLER, RadarFrame
+from mmwave_slam.jit import kernel
 
 _MIN_RANGE = 1e-6      # m: a point closer than this has no direction (numerical guard, not a tunable)
-_SINGULAR = 1e-9       # |det| of a minimal set below this: no unique solution (numerical guard)
 
 
-@dataclass(frozen=True, eq=False)
-class DopplerFit:
-    """One Doppler velocity solve.
-
-    ``params``: the solution or None when refused (then ``reason`` says why). For a single radar it
-    is the sensor velocity in its own frame (vx, vy[, vz]) m/s; for the base it is (v m/s, w rad/s
-    [, v_y m/s]). ``covariance`` matches ``params``. Per input point (N): ``valid`` (finite, non-zero
-    range), ``residuals`` measured - predicted v_r (m/s, NaN where invalid or refused), ``inliers``
-    and ``moving`` (|residual| above the moving threshold; False when refused).
-    """
-
-    params: np.ndarray | None
-    covariance: np.ndarray | None
-    valid: np.ndarray
-    residuals: np.ndarray
-    inliers: np.ndarray
-    moving: np.ndarray
-    reason: str | None = None
-    predicted: bool = False      # solved from the a-priori prediction's inliers (no RANSAC)
-
-    @property
-    def ok(self) -> bool:
-        return self.params is not None
-
-    @property
-    def inlier_fraction(self) -> float:
-        """Inliers over valid points (0 when there are none)."""
-        n = int(self.valid.sum())
-        return float(self.inliers.sum()) / n if n else 0.0
-
-
-def _refuse(n: int, valid: np.ndarray, reason: str) -> DopplerFit:
-    z = np.zeros(n, dtype=bool)
-    return DopplerFit(None, None, valid, np.full(n, np.nan), z, z.copy(), reason)
-
-
-def _spread(gram: np.ndarray, rows: int) -> float:
-    """Smallest singular value of a design matrix over sqrt(rows): ~ the angular spread (rad), from
-    its p x p Gram matrix ``gram`` (the same value as the SVD of the tall matrix, far cheaper; 2 x 2
-    in closed form, the planar and non-holonomic models)."""
-    if gram.shape == (2, 2):
-        a, b, c = float(gram[0, 0]), float(gram[0, 1]), float(gram[1, 1])
-        low = 0.5 * (a + c) - math.hypot(0.5 * (a - c), b)
-    else:
-        low = float(np.linalg.eigvalsh(gram)[0])
-    return math.sqrt(max(low, 0.0) / rows)
-
-
-def normal_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Least squares ``a @ x = b`` by the normal equations (``a`` full rank: its spread was checked
-    or its rows are a consensus set), 1 x 1 and 2 x 2 in closed form; lstsq when they are singular."""
-    gram, rhs = a.T @ a, a.T @ b
-    if gram.shape == (1, 1) and gram[0, 0] > 0:
-        return rhs / gram[0, 0]
-    if gram.shape == (2, 2):
-        det = gram[0, 0] * gram[1, 1] - gram[0, 1] * gram[1, 0]
-        if abs(det) > _SINGULAR * (gram[0, 0] * gram[1, 1]):
-            return np.array([gram[1, 1] * rhs[0] - gram[0, 1] * rhs[1], gram[0, 0] * rhs[1] - gram[1, 0] * rhs[0]]) / det
-    try:
-        return np.linalg.solve(gram, rhs)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(a, b, rcond=None)[0]
-
-
-def _inverse(gram: np.ndarray) -> np.ndarray:
-    """Inverse of a non-singular Gram matrix (its spread was checked), 1 x 1 and 2 x 2 in closed form."""
-    if gram.shape == (1, 1):
-        return 1.0 / gram
-    if gram.shape == (2, 2):
-        det = gram[0, 0] * gram[1, 1] - gram[0, 1] * gram[1, 0]
-        return np.array([[gram[1, 1], -gram[0, 1]], [-gram[1, 0], gram[0, 0]]]) / det
-    return np.linalg.inv(gram)
-
-
-def _smallest(keys: np.ndarray, p: int) -> np.ndarray:
-    """Column indices (k, p) of the p smallest keys of each row, smallest first: the first p columns
-    of ``argsort(keys, axis=1)`` (random sets without replacement) in p passes instead of a sort."""
-    keys = keys.copy()
-    rows = np.arange(len(keys))
-    out = np.empty((len(keys), p), dtype=np.intp)
-    for j in range(p):
-        out[:, j] = np.argmin(keys, axis=1)
-        keys[rows, out[:, j]] = np.inf
+@kernel
+def _unit_rows(points: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Unit vectors (N, 3) from ``origin`` (N, 3; or (0, 3): the zero vector) to ``points`` (N, 3);
+    NaN rows closer than ``_MIN_RANGE`` (or non-finite)."""
+    out = np.empty((points.shape[0], 3))
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        if origin.shape[0]:
+            x, y, z = x - origin[i, 0], y - origin[i, 1], z - origin[i, 2]
+        r = math.sqrt(x * x + y * y + z * z)
+        if r > _MIN_RANGE:
+            out[i, 0], out[i, 1], out[i, 2] = x / r, y / r, z / r
+        else:
+            out[i, 0] = out[i, 1] = out[i, 2] = np.nan
     return out
-
-
-def _minimal_solves(am: np.ndarray, bm: np.ndarray) -> np.ndarray:
-    """Solutions (k', p) of the non-singular minimal systems ``am`` (k, p, p) x = ``bm`` (k, p);
-    2 x 2 systems by Cramer's rule (the planar and non-holonomic models), larger ones by LU."""
-    if am.shape[1] == 2:
-        det = am[:, 0, 0] * am[:, 1, 1] - am[:, 0, 1] * am[:, 1, 0]
-        good = np.abs(det) > _SINGULAR
-        a, b, d = am[good], bm[good], det[good]
-        return np.column_stack([(b[:, 0] * a[:, 1, 1] - a[:, 0, 1] * b[:, 1]) / d,
-                                (a[:, 0, 0] * b[:, 1] - b[:, 0] * a[:, 1, 0]) / d])
-    good = np.abs(np.linalg.det(am)) > _SINGULAR
-    return np.linalg.solve(am[good], bm[good][..., None])[..., 0]
-
-
-def robust_linear_fit(a: np.ndarray, b: np.ndarray, threshold: np.ndarray, moving_threshold: np.ndarray,
-                      noise_floor: np.ndarray, cfg: DopplerConfig, rng: np.random.Generator,
-                      prediction: np.ndarray | None = None) -> DopplerFit:
-    """RANSAC (MSAC score) + least squares for ``a @ x = b`` with per-row gates.
-
-    ``a`` (N, p), ``b`` (N,) m/s; ``threshold``, ``moving_threshold`` and ``noise_floor`` (N,) m/s
-    are the inlier gate, the moving gate and the floor of the residual sigma. Rows with non-finite
-    values are invalid (kept in the output, never inliers). Minimal sets have p rows; all
-    ``cfg.ransac_hypotheses`` sets are solved at once (batched).
-
-    ``prediction`` (p,) is an a-priori ``x`` (the wheel odometry's). Its inliers, gated at ``threshold``
-    widened by ``cfg.prediction_tolerance`` of each row's predicted magnitude, seed the same least-squares
-    refinement in place of the RANSAC hypothesis (no random draws). RANSAC runs instead when fewer than
-    ``cfg.prediction_min_fraction`` of the valid rows end up inliers, or when the refined solution leaves
-    that gate on one of its inliers (it drifted away from the prediction: the wheels slip or stall).
-    ``DopplerFit.predicted`` says which.
-    """
-    n, p = a.shape
-    valid = np.isfinite(a).all(axis=1) & np.isfinite(b)
-    idx = np.flatnonzero(valid)
-    need = max(cfg.min_points, p + 1)
-    if len(idx) < need:
-        return _refuse(n, valid, f"too few points: {len(idx)} valid, need {need}")
-    av, bv, thr = a[idx], b[idx], threshold[idx]
-    spread = _spread(av.T @ av, len(av))
-    if spread < cfg.min_spread:
-        return _refuse(n, valid, f"degenerate geometry: spread {spread:.3f} < {cfg.min_spread}")
-    refined = None
-    if prediction is not None and np.isfinite(prediction).all():
-        x0 = np.asarray(prediction, dtype=np.float64).reshape(p)
-        gate = thr + cfg.prediction_tolerance * (np.abs(av) @ np.abs(x0))
-        refined = _refine(av, bv, thr, x0, np.abs(bv - av @ x0) < gate, cfg)
-        sol, inl = refined
-        if (inl.sum() < max(need, cfg.prediction_min_fraction * len(idx))
-                or not (np.abs(av[inl] @ (sol - x0)) < gate[inl]).all()):
-            refined = None            # the wheels do not explain the scan (slip, stale): RANSAC
-    predicted = refined is not None
-    if refined is None:
-        k = cfg.ransac_hypotheses
-        sets = _smallest(rng.random((k, len(idx))), p)                      # (k, p) distinct rows
-        am, bm = av[sets], bv[sets]
-        x = _minimal_solves(am, bm)                                         # (k', p)
-        if len(x) == 0:
-            return _refuse(n, valid, "degenerate geometry: every minimal set is singular")
-        res = bv[None, :] - x @ av.T
-        cost = np.minimum(res ** 2, thr[None, :] ** 2).sum(axis=1)          # MSAC
-        best = x[int(np.argmin(cost))]
-        refined = _refine(av, bv, thr, best, np.abs(res[int(np.argmin(cost))]) < thr, cfg)
-    sol, inl = refined
-    n_in = int(inl.sum())
-    need_in = max(need, int(np.ceil(cfg.min_inlier_fraction * len(idx))))
-    if n_in < need_in:
-        return _refuse(n, valid, f"too few inliers: {n_in} of {len(idx)}, need {need_in}")
-    a_in = av[inl]
-    gram_in = a_in.T @ a_in
-    spread_in = _spread(gram_in, n_in)
-    if spread_in < cfg.min_spread:
-        return _refuse(n, valid, f"degenerate inlier geometry: spread {spread_in:.3f} < {cfg.min_spread}")
-    r_in = bv[inl] - a_in @ sol
-    dof = max(n_in - p, 1)
-    sigma2 = max(float(r_in @ r_in) / dof, float(np.mean(noise_floor[idx][inl] ** 2)))
-    cov = sigma2 * _inverse(gram_in)
-    residuals = np.full(n, np.nan)
-    residuals[idx] = bv - av @ sol
-    inliers = np.zeros(n, dtype=bool)
-    inliers[idx[inl]] = True
-    moving = np.zeros(n, dtype=bool)
-    moving[idx] = np.abs(residuals[idx]) > moving_threshold[idx]
-    return DopplerFit(sol, cov, valid, residuals, inliers, moving, predicted=predicted)
-
-
-def _refine(av: np.ndarray, bv: np.ndarray, thr: np.ndarray, sol: np.ndarray, inl: np.ndarray,
-            cfg: DopplerConfig) -> tuple[np.ndarray, np.ndarray]:
-    """``cfg.refine_iterations`` rounds of least squares on the inliers ``inl`` and re-classification at
-    ``thr`` from the starting solution ``sol``; returns the solution and its inlier mask."""
-    for _ in range(cfg.refine_iterations):
-        if inl.sum() < len(sol):
-            break
-        sol = normal_solve(av[inl], bv[inl])
-        inl = np.abs(bv - av @ sol) < thr
-    return sol, inl
 
 
 def unit_directions(xyz: np.ndarray) -> np.ndarray:
     """Unit vectors (N, 3) towards points ``xyz`` (N, 3) m; NaN rows for points at the origin."""
-    r = np.linalg.norm(xyz, axis=1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(r > _MIN_RANGE, xyz / r, np.nan)
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"points must be N x 3, got {xyz.shape}")
+    return _unit_rows(xyz, np.zeros((0, 3)))
 
 
 def doppler_gates(resolution: np.ndarray | float, n: int, cfg: DopplerConfig):
@@ -248,14 +89,35 @@ def sensor_velocity(points: np.ndarray, resolution: float, cfg: DopplerConfig,
     return robust_linear_fit(a, pts[:, DOPPLER], *doppler_gates(resolution, len(pts), cfg), cfg, rng)
 
 
+@kernel
+def _design_row(a: np.ndarray, i: int, dx: float, dy: float, lx: float, ly: float) -> None:
+    """Row ``i`` of :func:`ego_design` (2 or 3 columns) for direction (dx, dy) and lever arm (lx, ly)."""
+    a[i, 0] = -dx
+    a[i, 1] = -(dy * lx - dx * ly)
+    if a.shape[1] > 2:
+        a[i, 2] = -dy
+
+
+@kernel
+def _design(directions: np.ndarray, levers: np.ndarray, lateral: bool) -> np.ndarray:
+    out = np.empty((directions.shape[0], 3 if lateral else 2))
+    for i in range(directions.shape[0]):
+        _design_row(out, i, directions[i, 0], directions[i, 1], levers[i, 0], levers[i, 1])
+    return out
+
+
 def ego_design(directions: np.ndarray, levers: np.ndarray, lateral: bool) -> np.ndarray:
     """Rows of ``v_r = A @ (v, w[, v_y])`` for static points: unit directions (N, 3) and the
     lever arms (N, 3) m of the radars that saw them, both in ``base_link`` (planar base motion)."""
-    dx, dy = directions[:, 0], directions[:, 1]
-    cols = [-dx, -(dy * levers[:, 0] - dx * levers[:, 1])]
-    if lateral:
-        cols.append(-dy)
-    return np.column_stack(cols)
+    return _design(np.ascontiguousarray(directions, dtype=np.float64),
+                   np.ascontiguousarray(levers, dtype=np.float64), bool(lateral))
+
+
+def _full_prediction(prediction: np.ndarray | None, cfg: DopplerConfig) -> np.ndarray | None:
+    """A (v, w) prediction extended by v_y = 0 for the lateral model (wheels cannot see sideways)."""
+    if prediction is not None and cfg.estimate_lateral and len(prediction) == 2:
+        return np.append(np.asarray(prediction, dtype=np.float64), 0.0)
+    return prediction
 
 
 def ego_motion(directions: np.ndarray, levers: np.ndarray, doppler: np.ndarray,
@@ -269,11 +131,10 @@ def ego_motion(directions: np.ndarray, levers: np.ndarray, doppler: np.ndarray,
     (v, w[, v_y]) (the wheels') seeding the solve, see :func:`robust_linear_fit`; a (v, w) one predicts
     v_y = 0 for the lateral model (wheels cannot see sideways motion).
     """
-    a = ego_design(np.asarray(directions, float), np.asarray(levers, float), cfg.estimate_lateral)
-    if prediction is not None and cfg.estimate_lateral and len(prediction) == 2:
-        prediction = np.append(np.asarray(prediction, dtype=np.float64), 0.0)
+    a = ego_design(directions, levers, cfg.estimate_lateral)
     doppler = np.asarray(doppler, dtype=np.float64)
-    return robust_linear_fit(a, doppler, *doppler_gates(resolution, len(doppler), cfg), cfg, rng, prediction)
+    return robust_linear_fit(a, doppler, *doppler_gates(resolution, len(doppler), cfg), cfg, rng,
+                             _full_prediction(prediction, cfg))
 
 
 def radar_resolutions(robot: Robot, cfg: DopplerConfig) -> np.ndarray:
@@ -323,22 +184,62 @@ def _levers(robot: Robot) -> np.ndarray:
     return hit[1]
 
 
+@kernel
+def _scan_rows(directions: np.ndarray, radar: np.ndarray, synthetic: np.ndarray, levers: np.ndarray,
+               gates: np.ndarray, lateral: bool):
+    """Design rows (N, p) of a merged scan (NaN for synthetic points) and its per-point gates (3, N)
+    from the per-radar lever arms (R, 3) and gates (R, 3); ``radar`` indexes them as numpy would
+    (negative from the end). Returns (rows, gates, False), or True last when an index is out of range."""
+    n, n_radars = directions.shape[0], levers.shape[0]
+    a, g = np.empty((n, 3 if lateral else 2)), np.empty((3, n))
+    for i in range(n):
+        k = radar[i] + n_radars if radar[i] < 0 else radar[i]
+        if k < 0 or k >= n_radars:
+            return a, g, True
+        if synthetic[i]:
+            _design_row(a, i, np.nan, np.nan, levers[k, 0], levers[k, 1])
+        else:
+            _design_row(a, i, directions[i, 0], directions[i, 1], levers[k, 0], levers[k, 1])
+        g[0, i], g[1, i], g[2, i] = gates[k, 0], gates[k, 1], gates[k, 2]
+    return a, g, False
+
+
+class ScanEgoMotion:
+    """:func:`ego_motion` on merged scans of one robot, with its radars' lever arms and gates built
+    once: ``resolutions`` (R,) m/s per radar (default :func:`radar_resolutions`); ValueError if not > 0."""
+
+    def __init__(self, robot: Robot, cfg: DopplerConfig, resolutions: np.ndarray | None = None):
+        self.cfg = cfg
+        self.levers = np.ascontiguousarray(_levers(robot), dtype=np.float64)
+        res = radar_resolutions(robot, cfg) if resolutions is None else np.asarray(resolutions, dtype=np.float64)
+        self.gates = np.ascontiguousarray(np.column_stack(doppler_gates(res, len(res), cfg)).reshape(-1, 3))
+
+    def __call__(self, scan: MergedScan, rng: np.random.Generator, prediction: np.ndarray | None = None,
+                 directions: np.ndarray | None = None) -> DopplerFit:
+        """The fit of ``scan`` (see :func:`ego_motion_from_scan`)."""
+        dirs = scan_directions(scan) if directions is None else np.ascontiguousarray(directions, dtype=np.float64)
+        a, gates, bad = _scan_rows(dirs, np.ascontiguousarray(scan.radar), np.ascontiguousarray(scan.synthetic),
+                                   self.levers, self.gates, bool(self.cfg.estimate_lateral))
+        if bad:
+            raise IndexError(f"scan.radar indexes {len(self.levers)} radars, got {np.unique(scan.radar)}")
+        return robust_linear_fit(a, scan.doppler, gates[0], gates[1], gates[2], self.cfg, rng,
+                                 _full_prediction(prediction, self.cfg))
+
+
 def ego_motion_from_scan(scan: MergedScan, robot: Robot, cfg: DopplerConfig, rng: np.random.Generator,
                          resolutions: np.ndarray | None = None, prediction: np.ndarray | None = None,
                          directions: np.ndarray | None = None) -> DopplerFit:
     """:func:`ego_motion` on a merged scan: directions from each point's ``origin``, lever arms
     from the robot's mounts (``scan.radar`` indexes ``robot.radars``); synthetic points are invalid.
-    ``directions``: :func:`scan_directions` of ``scan`` when the caller has them already."""
-    levers = _levers(robot)[scan.radar]
-    res_of = radar_resolutions(robot, cfg) if resolutions is None else np.asarray(resolutions, float)
-    dirs = scan_directions(scan) if directions is None else directions.copy()
-    dirs[scan.synthetic] = np.nan
-    return ego_motion(dirs, levers.reshape(-1, 3), scan.doppler, res_of[scan.radar], cfg, rng, prediction)
+    ``directions``: :func:`scan_directions` of ``scan`` when the caller has them already (not modified).
+    A caller solving many scans keeps a :class:`ScanEgoMotion` instead."""
+    return ScanEgoMotion(robot, cfg, resolutions)(scan, rng, prediction, directions)
 
 
 def scan_directions(scan: MergedScan) -> np.ndarray:
     """Unit vectors (N, 3) in ``base_link`` from each point's radar (``origin``) to the point."""
-    return unit_directions(scan.points - scan.origin)
+    return _unit_rows(np.ascontiguousarray(scan.points, dtype=np.float64),
+                      np.ascontiguousarray(scan.origin, dtype=np.float64))
 
 
 def flag_moving(scan: MergedScan, fit: DopplerFit) -> MergedScan:
