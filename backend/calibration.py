@@ -19,6 +19,7 @@ ICP steps (:meth:`WheelCalibration.update`) and Doppler ego-velocities
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,13 +56,19 @@ class ScaleState:
         chi2 = max(self.s_mm - 2 * k * self.s_wm + k * k * self.s_ww, 0.0)
         return max(chi2 / max(self.dof - 1, 1), self.min_factor)
 
+    def moments(self) -> tuple[float, float, float]:
+        """(:attr:`factor`, :attr:`information`, :attr:`estimate`), the factor computed once."""
+        f = self.factor
+        info = self.prior_information + self.s_ww / f
+        return f, info, (self.prior_vector + self.s_wm / f) / info
+
     @property
     def information(self) -> float:
-        return self.prior_information + self.s_ww / self.factor
+        return self.moments()[1]
 
     @property
     def estimate(self) -> float:
-        return (self.prior_vector + self.s_wm / self.factor) / self.information
+        return self.moments()[2]
 
     @property
     def sigma(self) -> float:
@@ -121,34 +128,53 @@ class WheelCalibration:
         cfg = self.config
         if not cfg.enabled:
             return
-        w = np.asarray(wheel_velocity, dtype=np.float64)[:2]
-        cw = np.asarray(wheel_cov, dtype=np.float64)[:2, :2]
-        d = np.asarray(doppler, dtype=np.float64)[:2]
-        cd = np.asarray(doppler_cov, dtype=np.float64)[:2, :2]
-        if not (np.isfinite(w).all() and np.isfinite(cw).all() and np.isfinite(d).all() and np.isfinite(cd).all()):
+        w = np.asarray(wheel_velocity, dtype=np.float64)[:2].tolist()
+        cw = np.asarray(wheel_cov, dtype=np.float64)[:2, :2].tolist()
+        d = np.asarray(doppler, dtype=np.float64)[:2].tolist()
+        cd = np.asarray(doppler_cov, dtype=np.float64)[:2, :2].tolist()
+        if not all(map(math.isfinite, (*w, *cw[0], *cw[1], *d, *cd[0], *cd[1]))):
             return
-        floor = np.square(np.asarray(cfg.doppler_sigma_floor, dtype=np.float64))
+        floor = cfg.doppler_sigma_floor
         if cfg.doppler_translation and abs(w[0]) >= cfg.min_speed:
-            self._add(self.translation, w[:1], d[:1], cd[:1, :1] + floor[0], cw[:1, :1], cfg.gate_chi2_1dof, t)
+            self._add_scalar(self.translation, w[0], d[0], cd[0][0] + floor[0] ** 2, cw[0][0], cfg.gate_chi2_1dof, t)
         if yaw and cfg.estimate_yaw and cfg.doppler_yaw and abs(w[1]) >= cfg.min_yaw_rate:
-            self._add(self.yaw, w[1:], d[1:], cd[1:, 1:] + floor[1], cw[1:, 1:], cfg.gate_chi2_1dof, t)
+            self._add_scalar(self.yaw, w[1], d[1], cd[1][1] + floor[1] ** 2, cw[1][1], cfg.gate_chi2_1dof, t)
 
     def _add(self, s: ScaleState, w: np.ndarray, meas: np.ndarray, meas_cov: np.ndarray, wheel_cov: np.ndarray,
              gate: float, t: float) -> None:
         """Weighted least-squares update of ``meas = k w + n`` (n ~ N(0, meas_cov + k^2 wheel_cov))
         with a chi^2 gate on the residual that includes the estimate's own uncertainty."""
-        k, f = s.estimate, s.factor
+        if len(w) == 1:
+            self._add_scalar(s, float(w[0]), float(meas[0]), float(meas_cov[0, 0]), float(wheel_cov[0, 0]), gate, t)
+            return
+        f, info, k = s.moments()
         resid_cov = meas_cov + k ** 2 * wheel_cov
         resid = meas - k * w
-        gate_cov = f * resid_cov + np.outer(w, w) / s.information
+        gate_cov = f * resid_cov + np.outer(w, w) / info
         if float(resid @ np.linalg.solve(gate_cov, resid)) > gate:
             s.outliers += 1
             return
         lam_w = np.linalg.solve(resid_cov, w)
-        s.s_ww += float(w @ lam_w)
-        s.s_wm += float(meas @ lam_w)
-        s.s_mm += float(meas @ np.linalg.solve(resid_cov, meas))
-        s.dof += len(w)
+        self._accept(s, float(w @ lam_w), float(meas @ lam_w), float(meas @ np.linalg.solve(resid_cov, meas)), len(w), t)
+
+    def _add_scalar(self, s: ScaleState, w: float, meas: float, meas_var: float, wheel_var: float, gate: float,
+                    t: float) -> None:
+        """:meth:`_add` of one dimension, in scalars (the Doppler samples: one per merged frame)."""
+        f, info, k = s.moments()
+        resid_var = meas_var + k ** 2 * wheel_var
+        resid = meas - k * w
+        if resid * (resid / (f * resid_var + w * w / info)) > gate:
+            s.outliers += 1
+            return
+        lam_w = w / resid_var
+        self._accept(s, w * lam_w, meas * lam_w, meas * (meas / resid_var), 1, t)
+
+    def _accept(self, s: ScaleState, ww: float, wm: float, mm: float, dof: int, t: float) -> None:
+        """Add one accepted measurement's ``w^T L w``, ``w^T L m``, ``m^T L m`` and dimensions to ``s``."""
+        s.s_ww += ww
+        s.s_wm += wm
+        s.s_mm += mm
+        s.dof += dof
         s.accepted += 1
         self._mark(s, t)
 

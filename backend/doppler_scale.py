@@ -25,6 +25,7 @@ every scan. :func:`speed_given_yaw_rate` then solves ``v`` alone with ``w`` held
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -32,15 +33,94 @@ from scipy.special import ndtr
 
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import DopplerConfig
-from mmwave_slam.frontend.doppler import (DopplerFit, doppler_gates, ego_design, normal_solve, robust_linear_fit,
+from mmwave_slam.frontend.doppler import (DopplerFit, _design_row, doppler_gates, ego_design, robust_linear_fit,
                                           scan_directions)
+from mmwave_slam.frontend.doppler_fit import _solve_rows
 from mmwave_slam.frontend.scan import MergedScan
+from mmwave_slam.jit import kernel
 
 # Numerical resolution of the deconvolution (not tunables): the grid (10 mrad) and histogram (5 mrad)
 # are far finer than the ~50 mrad elevation noise; one warm-started EM iteration per merged scan
-# recovers edge masses to 0.03 within 400 scans (tests/test_doppler_scale.py), ~0.1 ms per scan.
+# recovers edge masses to 0.03 within 400 scans (tests/test_doppler_scale.py), ~10 us per scan compiled.
 _NODES = 27
 _BINS = 52
+
+
+@kernel
+def _add_and_em(e_m, radar, lo, width, active, counts, weights, bin_lik, cos, centre_cos):
+    """:meth:`ElevationPrior.add_and_ratio` on the prior's arrays: ``counts`` (R, B) updated in place;
+    returns (ratios (N,), new weights (R, K), new table (R, B), False), True last for a radar index
+    out of range. The EM step does not form the (R, B, K) responsibilities; the table uses the
+    weights before the step (one iteration behind); radars with no counts keep their weights."""
+    n_r, n_b, n_k = bin_lik.shape
+    n = len(e_m)
+    ratio, idx = np.ones(n), np.full(n, -1)
+    for i in range(n):
+        if radar[i] < 0 or radar[i] >= n_r:
+            return ratio, weights, centre_cos, True            # nothing counted
+    for i in range(n):
+        r = radar[i]
+        pos = (e_m[i] - lo[r]) / width[r]
+        if pos >= 0.0 and pos <= n_b and active[r]:            # False for NaN too
+            idx[i] = min(int(pos), n_b - 1)
+            counts[r, idx[i]] += 1.0
+    table, new_w = np.empty((n_r, n_b)), np.empty((n_r, n_k))
+    denom = np.empty(n_b)
+    for r in range(n_r):
+        total = 0.0
+        for b in range(n_b):
+            s, t = 0.0, 0.0
+            for k in range(n_k):
+                s += bin_lik[r, b, k] * weights[r, k]
+                t += bin_lik[r, b, k] * (weights[r, k] * cos[r, k])
+            denom[b] = max(s, 1e-300)
+            table[r, b] = t / denom[b] / centre_cos[r, b]
+            total += counts[r, b]
+        for k in range(n_k):
+            acc = 0.0
+            for b in range(n_b):
+                acc += counts[r, b] / denom[b] * bin_lik[r, b, k]
+            new_w[r, k] = weights[r, k] * acc / max(total, 1.0) if total > 0 else weights[r, k]
+    for i in range(n):
+        if idx[i] >= 0:
+            ratio[i] = table[radar[i], idx[i]]
+    return ratio, new_w, table, False
+
+
+@kernel
+def _elevations(dirs, inliers, radar, rot_z):
+    """Indices (M,) of the inliers with a finite direction and their measured elevations (M,) rad:
+    ``arcsin((R^T d)_z)``, ``rot_z`` (R, 3) the third column of each radar's rotation."""
+    n = len(inliers)
+    use, e_m = np.empty(n, dtype=np.int64), np.empty(n)
+    m = 0
+    for i in range(n):
+        d0, d1, d2 = dirs[i, 0], dirs[i, 1], dirs[i, 2]
+        if inliers[i] and math.isfinite(d0) and math.isfinite(d1) and math.isfinite(d2):
+            k = radar[i]
+            z = rot_z[k, 0] * d0 + rot_z[k, 1] * d1 + rot_z[k, 2] * d2
+            e_m[m], use[m] = math.asin(min(max(z, -1.0), 1.0)), i
+            m += 1
+    return use[:m], e_m[:m]
+
+
+@kernel
+def _corrected_solve(dirs, use, ratio, radar, levers, doppler, lateral, yaw_rate, has_yaw):
+    """Least-squares (v, w[, v_y]) over the rows ``use`` with their horizontal directions scaled by
+    ``ratio``; with ``has_yaw`` only ``(v,)``, w held at ``yaw_rate``."""
+    m = len(use)
+    a, b = np.empty((m, 3 if lateral else 2)), np.empty(m)
+    for j in range(m):
+        i, k = use[j], radar[use[j]]
+        _design_row(a, j, dirs[i, 0] * ratio[j], dirs[i, 1] * ratio[j], levers[k, 0], levers[k, 1])
+        b[j] = doppler[i]
+    if has_yaw:
+        a1 = np.empty((m, 1))
+        for j in range(m):
+            b[j] = b[j] - a[j, 1] * yaw_rate
+            a1[j, 0] = a[j, 0]
+        return _solve_rows(a1, b, np.ones(m, dtype=np.bool_))
+    return _solve_rows(a, b, np.ones(m, dtype=np.bool_))
 
 
 class ElevationPrior:
@@ -57,12 +137,12 @@ class ElevationPrior:
         lo, hi = win[:, 0], np.where(self.active, win[:, 1], win[:, 0] + 1.0)   # placeholder span if inactive
         frac = np.linspace(0.0, 1.0, _NODES)
         self.nodes = lo[:, None] + (hi - lo)[:, None] * frac                      # (R, K)
-        self._lo, self._width = lo, (hi - lo) / _BINS
+        self._lo, self._width = np.ascontiguousarray(lo), (hi - lo) / _BINS
         centres = lo[:, None] + self._width[:, None] * (np.arange(_BINS) + 0.5)   # (R, B)
         self._z = ndtr((hi[:, None] - self.nodes) / sigma) - ndtr((lo[:, None] - self.nodes) / sigma)
         self._bin_lik = np.exp(-0.5 * np.square((centres[:, :, None] - self.nodes[:, None, :]) / sigma)) / self._z[:, None, :]
         self._cos = np.cos(self.nodes)
-        self._centre_cos = np.cos(centres)
+        self._centre_cos = np.ascontiguousarray(np.cos(centres))
         self.counts = np.zeros((len(win), _BINS))
         self.weights = np.full((len(win), _NODES), 1.0 / _NODES)   # mixing weights of the *observed* mixture
         self._table = np.ones((len(win), _BINS))                     # E[cos el | bin] / cos(bin centre)
@@ -72,29 +152,17 @@ class ElevationPrior:
         refine the weights by EM, and return ``E[cos el | e_m] / cos(e_m)`` (N,) per point (the
         bin-centre value: 5 mrad bins on the thesis window, so the rounding averages out); points
         outside their window or of a radar without one get 1 and are not counted."""
-        pos = (e_m - self._lo[radar]) / self._width[radar]
-        ok = (pos >= 0.0) & (pos <= _BINS) & self.active[radar]           # False for NaN too
-        idx = np.minimum(pos[ok].astype(np.int64), _BINS - 1)
-        n_r = len(self.counts)
-        self.counts += np.bincount(radar[ok] * _BINS + idx, minlength=n_r * _BINS).reshape(n_r, _BINS)
-        self._em_step()
-        out = np.ones(len(e_m))
-        out[ok] = self._table[radar[ok], idx]
-        return out
+        ratio, weights, table, bad = _add_and_em(
+            np.ascontiguousarray(e_m, dtype=np.float64), np.ascontiguousarray(radar, dtype=np.int64), self._lo,
+            self._width, self.active, self.counts, self.weights, self._bin_lik, self._cos, self._centre_cos)
+        if bad:
+            raise IndexError(f"radar index out of range for {len(self.counts)} radars: {np.unique(radar)}")
+        self.weights, self._table = weights, table
+        return ratio
 
     def add(self, e_m, radar) -> None:
         """:meth:`add_and_ratio` without the ratios."""
         self.add_and_ratio(np.asarray(e_m, dtype=np.float64), np.asarray(radar, dtype=np.int64))
-
-    def _em_step(self) -> None:
-        """One EM iteration, warm-started, without forming the (R, B, K) responsibilities; the table
-        uses the weights before the step (one iteration behind). Radars with no counts keep theirs."""
-        w = self.weights
-        denom = np.maximum(np.einsum("rbk,rk->rb", self._bin_lik, w), 1e-300)
-        self._table = np.einsum("rbk,rk->rb", self._bin_lik, w * self._cos) / denom / self._centre_cos
-        totals = self.counts.sum(axis=1, keepdims=True)
-        step = w * np.einsum("rb,rbk->rk", self.counts / denom, self._bin_lik) / np.maximum(totals, 1.0)
-        self.weights = np.where(totals > 0, step, w)
 
     def expected_cos(self, e_m: np.ndarray, radar: np.ndarray) -> np.ndarray:
         """``E[cos el | e_m]`` (N,), exact for each point (not binned)."""
@@ -117,6 +185,7 @@ class DopplerSpeed:
         ext = [robot.extrinsic(r.name) for r in robot.radars]
         self.rotations = np.array([e[:3, :3] for e in ext]).reshape(-1, 3, 3)
         self.levers = np.array([e[:3, 3] for e in ext]).reshape(-1, 3)
+        self._rot_z = np.ascontiguousarray(self.rotations[:, :, 2])     # (R^T d)_z = d . (third column)
         self.prior = ElevationPrior([robot.radar_model(r.name).elevation_fov_rad for r in robot.radars], sigma)
 
     def speed(self, scan: MergedScan, fit: DopplerFit, yaw_rate: float | None = None,
@@ -127,19 +196,15 @@ class DopplerSpeed:
         ``directions``: ``frontend.doppler.scan_directions(scan)`` when the caller has them."""
         if not fit.ok:
             return None
-        dirs = scan_directions(scan) if directions is None else directions
-        use = fit.inliers & np.isfinite(dirs).all(axis=1)
-        if use.sum() < 3:
+        dirs = np.ascontiguousarray(scan_directions(scan) if directions is None else directions, dtype=np.float64)
+        radar = np.ascontiguousarray(scan.radar, dtype=np.int64)
+        use, e_m = _elevations(dirs, fit.inliers, radar, self._rot_z)
+        if len(use) < 3:
             return None
-        dirs, radar = dirs[use], scan.radar[use]
-        in_radar_z = np.einsum("nj,nj->n", self.rotations[radar, :, 2], dirs)    # (R^T d)_z per point
-        e_m = np.arcsin(np.minimum(np.maximum(in_radar_z, -1.0), 1.0))
-        dirs[:, :2] *= self.prior.add_and_ratio(e_m, radar)[:, None]
-        a = ego_design(dirs, self.levers[radar], lateral=len(fit.params) > 2)
-        b = scan.doppler[use]
-        if yaw_rate is not None:
-            b, a = b - a[:, 1] * yaw_rate, a[:, :1]
-        sol = normal_solve(a, b)           # the fit checked the spread of these inliers
+        ratio = self.prior.add_and_ratio(e_m, radar[use])
+        sol = _corrected_solve(dirs, use, ratio, radar, self.levers, np.ascontiguousarray(scan.doppler, dtype=np.float64),
+                               len(fit.params) > 2, 0.0 if yaw_rate is None else float(yaw_rate), yaw_rate is not None)
+        # (the fit checked the spread of these inliers)
         if yaw_rate is not None:
             sol = np.array([sol[0], yaw_rate])
         return sol[:2] if np.isfinite(sol).all() else None

@@ -14,8 +14,10 @@ Times in s, poses (x m, y m, yaw rad) in ``odom``.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 
@@ -26,7 +28,7 @@ from mmwave_slam.backend.doppler_scale import DopplerSpeed, speed_given_yaw_rate
 from mmwave_slam.backend.kinematics import WheelOdometry
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import FrontendConfig
-from mmwave_slam.frontend.doppler import ego_motion_from_scan, flag_moving, radar_resolutions, scan_directions
+from mmwave_slam.frontend.doppler import ScanEgoMotion, flag_moving, radar_resolutions, scan_directions
 from mmwave_slam.frontend.icp import IcpOdometry
 from mmwave_slam.frontend.merge import Accumulator, Merger
 from mmwave_slam.frontend.scan import MergedScan
@@ -57,6 +59,7 @@ class FrontendChain:
         self.lasers = {s.name: (s.mount.matrix(), s.range_window) for s in robot.lasers}
         self.resolutions = radar_resolutions(robot, config.doppler) if robot.radars else np.zeros(0)
         self.levers = np.array([robot.extrinsic(r.name)[:3, 3] for r in robot.radars]).reshape(-1, 3)
+        self.ego_motion = ScanEgoMotion(robot, config.doppler, self.resolutions) if robot.radars else None
         sigma = kinematics.calibration.doppler_elevation_sigma
         self.doppler_speed = DopplerSpeed(robot, sigma) if robot.radars and sigma > 0 else None
         self.candidates: list[Candidate] = []
@@ -65,6 +68,8 @@ class FrontendChain:
         self.drops: Counter = Counter()       # events / frames / candidates not used, by reason
         self._merge_ms = 0.0
         self._frames_in_candidate: list[int] = []
+        if self.ego_motion is not None and config.doppler.enabled:
+            self._warm_up(sigma)
 
     # --- events ------------------------------------------------------------------------------
 
@@ -150,8 +155,7 @@ class FrontendChain:
         wheel = self._wheel_rates(scan.t)
         prediction = wheel[0] if wheel is not None and self.config.doppler.wheel_prediction else None
         dirs = scan_directions(scan)
-        fit = ego_motion_from_scan(scan, self.robot, self.config.doppler, self.rng, self.resolutions,
-                                   prediction, dirs)
+        fit = self.ego_motion(scan, self.rng, prediction, dirs)
         self.counts["doppler_ok" if fit.ok else "doppler_refused"] += 1
         self.counts["doppler_wheel_seeded"] += int(fit.predicted)   # the rest of the solves ran RANSAC
         self._calibrate_with_doppler(scan, fit, wheel, dirs)
@@ -159,6 +163,21 @@ class FrontendChain:
             return scan
         self.counts["doppler_moving_points"] += int(fit.moving.sum())
         return flag_moving(scan, fit)
+
+    def _warm_up(self, sigma: float) -> None:
+        """Run the Doppler solve and speed once on a synthetic scan, with a throwaway generator and
+        elevation prior, so that their compiled kernels (``mmwave_slam.jit``) are loaded now and not
+        on the first merged frame (~0.3 s once per process, most of it numba's own start-up)."""
+        n = 4 * len(self.levers)
+        az, radar = np.linspace(-1.0, 1.0, n), np.arange(n) % len(self.levers)
+        origin = self.levers[radar]
+        scan = MergedScan(0.0, origin + np.column_stack([np.cos(az), np.sin(az), np.zeros(n)]), origin, radar,
+                          -0.5 * np.cos(az), np.zeros(n))
+        dirs = scan_directions(scan)
+        fit = self.ego_motion(scan, np.random.default_rng(0), np.array([0.5, 0.0]), dirs)
+        if self.doppler_speed is not None:
+            fake = replace(fit, params=np.array([0.5, 0.0]), covariance=np.eye(2), inliers=np.ones(n, dtype=bool))
+            DopplerSpeed(self.robot, sigma).speed(scan, fake, None, dirs)
 
     def _wheel_rates(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
         """Raw odometry (v m/s, w rad/s) over the merge period ending at ``t`` and its 2 x 2 covariance;
@@ -168,8 +187,11 @@ class FrontendChain:
             inc, inc_cov = self.odometry.increment_with_covariance(t - period, t)
         except ValueError:
             return None
-        wheel = np.array([np.hypot(inc[0], inc[1]) * np.sign(inc[0]), inc[2]]) / period
-        return wheel, inc_cov[np.ix_([0, 2], [0, 2])] / period ** 2
+        dx, dy, dyaw = inc.tolist()
+        sign = 1.0 if dx > 0 else -1.0 if dx < 0 else dx        # numpy.sign: 0 at 0, NaN for NaN
+        (c00, _, c02), _, (c20, _, c22) = inc_cov.tolist()
+        wheel = np.array([math.hypot(dx, dy) * sign / period, dyaw / period])
+        return wheel, np.array([[c00, c02], [c20, c22]]) / period ** 2
 
     def _calibrate_with_doppler(self, scan: MergedScan, fit, wheel_rates, dirs: np.ndarray) -> None:
         """Feed the Doppler (v, w) of the merge period ending at ``scan.t`` and the raw wheel (v, w) over
