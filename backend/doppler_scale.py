@@ -44,6 +44,7 @@ from mmwave_slam.jit import kernel
 # recovers edge masses to 0.03 within 400 scans (tests/test_doppler_scale.py), ~10 us per scan compiled.
 _NODES = 27
 _BINS = 52
+_WEIGHT_FLOOR = 1e-300   # weights stay normal floats (subnormal arithmetic is ~20x slower; runs of hours)
 
 
 @kernel
@@ -51,7 +52,8 @@ def _add_and_em(e_m, radar, lo, width, active, counts, weights, bin_lik, cos, ce
     """:meth:`ElevationPrior.add_and_ratio` on the prior's arrays: ``counts`` (R, B) updated in place;
     returns (ratios (N,), new weights (R, K), new table (R, B), False), True last for a radar index
     out of range. The EM step does not form the (R, B, K) responsibilities; the table uses the
-    weights before the step (one iteration behind); radars with no counts keep their weights."""
+    weights before the step (one iteration behind); radars with no counts keep their weights; a weight
+    never falls below ``_WEIGHT_FLOOR``."""
     n_r, n_b, n_k = bin_lik.shape
     n = len(e_m)
     ratio, idx = np.ones(n), np.full(n, -1)
@@ -64,23 +66,29 @@ def _add_and_em(e_m, radar, lo, width, active, counts, weights, bin_lik, cos, ce
         if pos >= 0.0 and pos <= n_b and active[r]:            # False for NaN too
             idx[i] = min(int(pos), n_b - 1)
             counts[r, idx[i]] += 1.0
+    # each sum runs over its index in order; the loops are nested so that the sums of one pass are
+    # independent of each other (no chain of dependent additions: ~5x faster, same values)
     table, new_w = np.empty((n_r, n_b)), np.empty((n_r, n_k))
-    denom = np.empty(n_b)
+    s, t, acc = np.empty(n_b), np.empty(n_b), np.empty(n_k)
     for r in range(n_r):
+        s[:] = 0.0
+        t[:] = 0.0
+        acc[:] = 0.0
+        for k in range(n_k):
+            w, wc = weights[r, k], weights[r, k] * cos[r, k]
+            for b in range(n_b):
+                s[b] += bin_lik[r, b, k] * w
+                t[b] += bin_lik[r, b, k] * wc
         total = 0.0
         for b in range(n_b):
-            s, t = 0.0, 0.0
-            for k in range(n_k):
-                s += bin_lik[r, b, k] * weights[r, k]
-                t += bin_lik[r, b, k] * (weights[r, k] * cos[r, k])
-            denom[b] = max(s, 1e-300)
-            table[r, b] = t / denom[b] / centre_cos[r, b]
+            s[b] = max(s[b], 1e-300)                          # the denominator
+            table[r, b] = t[b] / s[b] / centre_cos[r, b]
             total += counts[r, b]
+            c = counts[r, b] / s[b]
+            for k in range(n_k):
+                acc[k] += c * bin_lik[r, b, k]
         for k in range(n_k):
-            acc = 0.0
-            for b in range(n_b):
-                acc += counts[r, b] / denom[b] * bin_lik[r, b, k]
-            new_w[r, k] = weights[r, k] * acc / max(total, 1.0) if total > 0 else weights[r, k]
+            new_w[r, k] = max(weights[r, k] * acc[k] / max(total, 1.0), _WEIGHT_FLOOR) if total > 0 else weights[r, k]
     for i in range(n):
         if idx[i] >= 0:
             ratio[i] = table[radar[i], idx[i]]

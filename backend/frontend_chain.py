@@ -25,7 +25,7 @@ from mmwave_slam.backend.calibration import WheelCalibration
 from mmwave_slam.backend.candidates import Candidate, FrameRecord, FrameTable, PoseOdometry, PoseOdometryConfig, laser_to_scan
 from mmwave_slam.backend.config import KinematicsConfig
 from mmwave_slam.backend.doppler_scale import DopplerSpeed, speed_given_yaw_rate
-from mmwave_slam.backend.kinematics import WheelOdometry
+from mmwave_slam.backend.kinematics import WheelOdometry, increment_covariance
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import FrontendConfig
 from mmwave_slam.frontend.doppler import ScanEgoMotion, flag_moving, radar_resolutions, scan_directions
@@ -68,8 +68,7 @@ class FrontendChain:
         self.drops: Counter = Counter()       # events / frames / candidates not used, by reason
         self._merge_ms = 0.0
         self._frames_in_candidate: list[int] = []
-        if self.ego_motion is not None and config.doppler.enabled:
-            self._warm_up(sigma)
+        self._warm_up(sigma)
 
     # --- events ------------------------------------------------------------------------------
 
@@ -165,9 +164,16 @@ class FrontendChain:
         return flag_moving(scan, fit)
 
     def _warm_up(self, sigma: float) -> None:
-        """Run the Doppler solve and speed once on a synthetic scan, with a throwaway generator and
-        elevation prior, so that their compiled kernels (``mmwave_slam.jit``) are loaded now and not
-        on the first merged frame (~0.3 s once per process, most of it numba's own start-up)."""
+        """Run the wheel covariance, the Doppler solve and the speed once on synthetic data (throwaway
+        generator and elevation prior, no state touched), so that their compiled kernels
+        (``mmwave_slam.jit``) are loaded now and not on the first merged frame (~0.3 s once per
+        process, most of it numba's own start-up)."""
+        if self.source == "wheels":
+            cfg = self.odometry.config
+            increment_covariance([0.01], [1.0], [1.0], self.odometry.wheel_radius, self.odometry.wheel_base,
+                                 cfg.wheel_rate_noise_density, cfg.wheel_slip_variance, cfg.integrator)
+        if self.ego_motion is None or not self.config.doppler.enabled:
+            return
         n = 4 * len(self.levers)
         az, radar = np.linspace(-1.0, 1.0, n), np.arange(n) % len(self.levers)
         origin = self.levers[radar]

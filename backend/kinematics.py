@@ -25,6 +25,7 @@ from mmwave_slam.frontend.geometry import compose_increments, relative_pose, wra
 from mmwave_slam.backend.config import KinematicsConfig
 from mmwave_slam.backend.wheel_history import WheelHistory
 from mmwave_slam.io.events import WheelSpeeds
+from mmwave_slam.jit import kernel
 
 Method = Literal["euler", "rk2", "exact"]
 METHODS: tuple[str, ...] = ("euler", "rk2", "exact")
@@ -34,6 +35,14 @@ METHODS: tuple[str, ...] = ("euler", "rk2", "exact")
 #: A numerical-analysis constant, not a tunable: both branches agree to machine precision.
 _SERIES_PHI = 1e-2
 _EPS = float(np.finfo(np.float64).eps)   # what numpy.sinc puts in place of a zero argument
+_CODES = {"euler": 0, "rk2": 1, "exact": 2}   # integrator -> int, for the scalar cores (compiled twins)
+
+
+def _method_code(method: str) -> int:
+    code = _CODES.get(method)
+    if code is None:
+        raise ValueError(f"unknown integrator '{method}' (allowed: {', '.join(METHODS)})")
+    return code
 
 
 def body_rates(w_left, w_right, wheel_radius: float, wheel_base: float) -> tuple[np.ndarray, np.ndarray]:
@@ -114,23 +123,28 @@ def step_pose(pose, dt: float, v: float, omega: float, method: Method = "exact")
     (bit-identical wherever ``math.sin/cos`` equal ``numpy.sin/cos``; tests/test_kinematics.py
     checks it), ~20x cheaper per call. Yaw is not wrapped.
     """
-    x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
+    return _step(float(pose[0]), float(pose[1]), float(pose[2]), dt, v, omega, _method_code(method))
+
+
+def _step(x: float, y: float, yaw: float, dt: float, v: float, omega: float, code: int) -> tuple[float, float, float]:
+    """:func:`step_pose` on scalars, integrator by ``_CODES``; plain Python, compiled twin :func:`_step_k`."""
     phi = omega * dt
     dist = v * dt
-    if method == "exact":
+    if code == 2:
         a = math.pi * (phi / math.pi)                # numpy.sinc(phi / pi), its zero guard included
         a = a if a else _EPS
         b = math.pi * (phi / (2.0 * math.pi))
         b = b if b else _EPS
         dx, dy = dist * (math.sin(a) / a), dist * (math.sin(phi / 2.0) * (math.sin(b) / b))
-    elif method == "rk2":
+    elif code == 1:
         dx, dy = dist * math.cos(phi / 2.0), dist * math.sin(phi / 2.0)
-    elif method == "euler":
-        dx, dy = dist, 0.0
     else:
-        raise ValueError(f"unknown integrator '{method}' (allowed: {', '.join(METHODS)})")
+        dx, dy = dist, 0.0
     c, s = math.cos(yaw + 0.0), math.sin(yaw + 0.0)
     return x + (c * dx - s * dy), y + (s * dx + c * dy), yaw + phi
+
+
+_step_k = kernel(_step)    # the same code compiled, for the covariance kernel (identity without JIT)
 
 
 def integrate(dt, v, omega, method: Method = "exact", start=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -157,10 +171,12 @@ def tangent_covariance(increment, cov) -> np.ndarray:
     return rot @ np.asarray(cov) @ rot.T
 
 
-def _step_jacobian(dt: float, v: float, omega: float, method: Method) -> tuple[float, float, float, float]:
-    """Scalar :func:`step_jacobians` of one step: d(dx, dy)/dv and d(dx, dy)/domega (d dyaw/domega = dt)."""
+@kernel
+def _step_jacobian(dt: float, v: float, omega: float, code: int) -> tuple[float, float, float, float]:
+    """Scalar :func:`step_jacobians` of one step (integrator by ``_CODES``): d(dx, dy)/dv and
+    d(dx, dy)/domega (d dyaw/domega = dt)."""
     phi = omega * dt
-    if method == "exact":
+    if code == 2:
         a = math.pi * (phi / math.pi)                # _arc_factors via numpy.sinc, its zero guard included
         a = a if a else _EPS
         h = math.pi * (phi / (2.0 * math.pi))
@@ -171,12 +187,10 @@ def _step_jacobian(dt: float, v: float, omega: float, method: Method) -> tuple[f
         else:
             ds, dc = (phi * math.cos(phi) - math.sin(phi)) / phi**2, (phi * math.sin(phi) - 1.0 + math.cos(phi)) / phi**2
         return dt * s, dt * c, v * dt * dt * ds, v * dt * dt * dc
-    if method == "rk2":
+    if code == 1:
         ch, sh = math.cos(phi / 2.0), math.sin(phi / 2.0)
         return dt * ch, dt * sh, -v * dt * dt * sh / 2.0, v * dt * dt * ch / 2.0
-    if method == "euler":
-        return dt, 0.0, 0.0, 0.0
-    raise ValueError(f"unknown integrator '{method}' (allowed: {', '.join(METHODS)})")
+    return dt, 0.0, 0.0, 0.0
 
 
 def increment_covariance(dt, w_left, w_right, wheel_radius: float, wheel_base: float,
@@ -189,9 +203,10 @@ def increment_covariance(dt, w_left, w_right, wheel_radius: float, wheel_base: f
     travel). Returns ``(dx, dy, dyaw)`` in the frame at the start and its 3 x 3 covariance
     there (m^2, m rad, rad^2). With ``P_n`` the end pose, a step's increment enters through
     ``[[1, 0, -(y_n - y_k+1)], [0, 1, x_n - x_k+1], [0, 0, 1]] @ blkdiag(R(yaw_k), 1)``.
-    Scalar loops (a call covers a few to a few tens of encoder steps, where numpy's per-call
-    overhead dominated); the poses are :func:`step_pose` chained from the origin, bit-identical to
-    :func:`integrate`; tests/test_kinematics.py checks the covariance against step_jacobians.
+    One compiled kernel of scalar loops (a call covers a few to a few tens of encoder steps, where
+    numpy's per-call overhead dominated); the poses are :func:`step_pose` chained from the origin,
+    bit-identical to :func:`integrate`; tests/test_kinematics.py checks the covariance against
+    step_jacobians.
     """
     return _increment_covariance_lists(np.asarray(dt, dtype=np.float64).reshape(-1).tolist(),
                                        np.asarray(w_left, dtype=np.float64).reshape(-1).tolist(),
@@ -204,39 +219,48 @@ def _increment_covariance_lists(dts: list[float], wls: list[float], wrs: list[fl
                                 noise_density: float, slip_variance: float,
                                 method: Method) -> tuple[np.ndarray, np.ndarray]:
     """:func:`increment_covariance` on Python lists of floats (steps dt s, wheel rates rad/s)."""
-    poses = [(0.0, 0.0, 0.0)]
-    rates = []
-    for h, wl, wr in zip(dts, wls, wrs):
-        v, omega = r * (wr + wl) / 2.0, r * (wr - wl) / b
-        rates.append((v, omega))
-        poses.append(step_pose(poses[-1], h, v, omega, method))
-    xn, yn = poses[-1][0], poses[-1][1]
-    nd2 = noise_density ** 2
+    end, cov = _increment_covariance_kernel(np.array(dts, dtype=np.float64), np.array(wls, dtype=np.float64),
+                                            np.array(wrs, dtype=np.float64), r, b, float(noise_density) ** 2,
+                                            float(slip_variance), _method_code(method))
+    end[2] = wrap_angle(end[2])
+    return end, cov
+
+
+@kernel
+def _increment_covariance_kernel(dts, wls, wrs, r, b, nd2, slip_variance, code):
+    """:func:`increment_covariance` (noise density squared ``nd2``, integrator by ``_CODES``); the end
+    yaw is not wrapped."""
+    n = len(dts)
+    px, py, pyaw = np.zeros(n + 1), np.zeros(n + 1), np.zeros(n + 1)
+    vs, oms = np.empty(n), np.empty(n)
+    for k in range(n):
+        vs[k], oms[k] = r * (wrs[k] + wls[k]) / 2.0, r * (wrs[k] - wls[k]) / b
+        px[k + 1], py[k + 1], pyaw[k + 1] = _step_k(px[k], py[k], pyaw[k], dts[k], vs[k], oms[k], code)
+    xn, yn = px[n], py[n]
     half_r, neg_dw, pos_dw = r / 2.0, -r / b, r / b
-    c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-    for k, (h, wl, wr) in enumerate(zip(dts, wls, wrs)):
+    cov = np.zeros((3, 3))
+    for k in range(n):
+        h = dts[k]
         if not h > 0:
             continue
-        v, omega = rates[k]
-        a0, a1, b0, b1 = _step_jacobian(h, v, omega, method)     # d(dx, dy)/dv, d(dx, dy)/domega
-        yaw = poses[k][2]
-        cy, sy = math.cos(yaw), math.sin(yaw)
-        lx, ly = xn - poses[k + 1][0], yn - poses[k + 1][1]
-        # each wheel's column (left: dv = r/2, dw = -r/b; right: dw = +r/b), unrolled, left first
-        for rate, dw in ((wl, neg_dw), (wr, pos_dw)):
+        a0, a1, b0, b1 = _step_jacobian(h, vs[k], oms[k], code)      # d(dx, dy)/dv, d(dx, dy)/domega
+        cy, sy = math.cos(pyaw[k]), math.sin(pyaw[k])
+        lx, ly = xn - px[k + 1], yn - py[k + 1]
+        for wheel in range(2):          # each wheel's column (left: dv = r/2, dw = -r/b; right: dw = +r/b)
+            rate, dw = (wls[k], neg_dw) if wheel == 0 else (wrs[k], pos_dw)
             jx, jy, jt = a0 * half_r + b0 * dw, a1 * half_r + b1 * dw, h * dw
             gx, gy = cy * jx - sy * jy - ly * jt, sy * jx + cy * jy + lx * jt
             var = (nd2 + slip_variance * abs(rate)) / h
             vgx, vgy = var * gx, var * gy
-            c00 += vgx * gx
-            c01 += vgx * gy
-            c02 += vgx * jt
-            c11 += vgy * gy
-            c12 += vgy * jt
-            c22 += var * jt * jt
-    cov = np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]])
-    end = np.array(poses[-1])
-    end[2] = wrap_angle(end[2])
+            cov[0, 0] += vgx * gx
+            cov[0, 1] += vgx * gy
+            cov[0, 2] += vgx * jt
+            cov[1, 1] += vgy * gy
+            cov[1, 2] += vgy * jt
+            cov[2, 2] += var * jt * jt
+    cov[1, 0], cov[2, 0], cov[2, 1] = cov[0, 1], cov[0, 2], cov[1, 2]
+    end = np.empty(3)
+    end[0], end[1], end[2] = xn, yn, pyaw[n]
     return end, cov
 
 

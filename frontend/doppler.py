@@ -31,8 +31,8 @@ import numpy as np
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import DopplerConfig
 from mmwave_slam.frontend.scan import MergedScan
-from mmwave_slam.frontend.doppler_fit import (DopplerFit, _minimal_solves, _refuse, _spread,  # noqa: F401 (re-exported)
-                                              normal_solve, robust_linear_fit)
+from mmwave_slam.frontend.doppler_fit import (DopplerFit, _minimal_solves, _refuse, _robust_fit,  # noqa: F401
+                                              _settings, _spread, normal_solve, robust_linear_fit)
 from mmwave_slam.io.events import DOPPLER, RadarFrame
 from mmwave_slam.jit import kernel
 
@@ -213,6 +213,7 @@ class ScanEgoMotion:
         self.levers = np.ascontiguousarray(_levers(robot), dtype=np.float64)
         res = radar_resolutions(robot, cfg) if resolutions is None else np.asarray(resolutions, dtype=np.float64)
         self.gates = np.ascontiguousarray(np.column_stack(doppler_gates(res, len(res), cfg)).reshape(-1, 3))
+        self.settings = _settings(cfg, 3 if cfg.estimate_lateral else 2)
 
     def __call__(self, scan: MergedScan, rng: np.random.Generator, prediction: np.ndarray | None = None,
                  directions: np.ndarray | None = None) -> DopplerFit:
@@ -222,8 +223,7 @@ class ScanEgoMotion:
                                    self.levers, self.gates, bool(self.cfg.estimate_lateral))
         if bad:
             raise IndexError(f"scan.radar indexes {len(self.levers)} radars, got {np.unique(scan.radar)}")
-        return robust_linear_fit(a, scan.doppler, gates[0], gates[1], gates[2], self.cfg, rng,
-                                 _full_prediction(prediction, self.cfg))
+        return _robust_fit(a, scan.doppler, gates, self.cfg, self.settings, rng, _full_prediction(prediction, self.cfg))
 
 
 def ego_motion_from_scan(scan: MergedScan, robot: Robot, cfg: DopplerConfig, rng: np.random.Generator,
@@ -244,9 +244,12 @@ def scan_directions(scan: MergedScan) -> np.ndarray:
 
 def flag_moving(scan: MergedScan, fit: DopplerFit) -> MergedScan:
     """``scan`` with ``moving`` also set where ``fit`` (from :func:`ego_motion_from_scan` on this
-    scan) found the Doppler inconsistent with a static world; unchanged when the fit was refused."""
+    scan) found the Doppler inconsistent with a static world; ``scan`` itself when the fit flagged no
+    point (e.g. it was refused)."""
     if len(fit.moving) != len(scan):
         raise ValueError(f"fit has {len(fit.moving)} points, scan has {len(scan)}")
+    if not fit.moving.any():
+        return scan
     return replace(scan, moving=scan.moving | fit.moving)
 
 

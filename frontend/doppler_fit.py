@@ -158,17 +158,30 @@ def _refine(av: np.ndarray, bv: np.ndarray, thr: np.ndarray, sol: np.ndarray, in
     return sol, inl
 
 
+def _settings(cfg: DopplerConfig, p: int) -> np.ndarray:
+    """The config's numbers :func:`_fit_kernel` reads, for ``p`` unknowns (one array: fewer arguments
+    to dispatch)."""
+    return np.array([cfg.prediction_tolerance, cfg.refine_iterations, max(cfg.min_points, p + 1),
+                     cfg.prediction_min_fraction, cfg.min_inlier_fraction, cfg.min_spread], dtype=np.float64)
+
+
 @kernel
-def _fit_kernel(a, b, thr, moving_thr, noise_floor, x0, mode, tolerance, iterations, need, min_fraction,
-                min_inlier_fraction, min_spread):
+def _fit_kernel(a, b, gates, x0, mode, settings):
     """Everything of :func:`robust_linear_fit` but the RANSAC draws, on full rows (invalid ones kept).
 
+    ``gates`` (3, N): inlier, moving and noise-floor thresholds; ``settings``: :func:`_settings`.
     ``mode`` ``_SCREEN``: validity and spread only (then ``_RANSAC``); ``_SEED``: from the prediction
-    ``x0`` and its widened gate (``_RANSAC`` when it does not explain the rows); ``_HYPOTHESIS``: from
-    the best RANSAC hypothesis ``x0``. Returns (outcome, count, value, solution, covariance, valid,
-    residuals, inliers, moving); count and value are what a refusal's reason quotes (valid rows and
-    spread, or inliers and the inliers needed / their spread)."""
+    ``x0`` and its widened gate (``_RANSAC`` when it does not explain the rows; ``_SCREEN`` when ``x0``
+    is not finite); ``_HYPOTHESIS``: from the best RANSAC hypothesis ``x0``. Returns (outcome, count,
+    value, solution, covariance, valid, residuals, inliers, moving); count and value are what a
+    refusal's reason quotes (valid rows and spread, or inliers and the inliers needed / their spread)."""
+    thr, moving_thr, noise_floor = gates[0], gates[1], gates[2]
+    tolerance, iterations, need = settings[0], int(settings[1]), int(settings[2])
+    min_fraction, min_inlier_fraction, min_spread = settings[3], settings[4], settings[5]
     n, p = a.shape
+    for j in range(p):
+        if not math.isfinite(x0[j]):
+            mode = _SCREEN if mode == _SEED else mode
     valid = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         ok = math.isfinite(b[i])
@@ -189,7 +202,12 @@ def _fit_kernel(a, b, thr, moving_thr, noise_floor, x0, mode, tolerance, iterati
         return _DEGENERATE if spread < min_spread else _RANSAC, m, spread, sol, cov, valid, residuals, inliers, moving
     r0 = np.abs(_residuals(av, bv, x0))
     if mode == _SEED:
-        gate = tv + tolerance * (np.abs(av) @ np.abs(x0))
+        gate = np.empty(m)
+        for i in range(m):
+            s = 0.0
+            for j in range(p):
+                s += abs(av[i, j]) * abs(x0[j])
+            gate[i] = tv[i] + tolerance * s
         sol, inl = _refine(av, bv, tv, x0, r0 < gate, iterations)
         accept = np.sum(inl) >= max(need, min_fraction * m)
         if accept:
@@ -267,30 +285,34 @@ def robust_linear_fit(a: np.ndarray, b: np.ndarray, threshold: np.ndarray, movin
     ``DopplerFit.predicted`` says which.
     """
     a = np.ascontiguousarray(a, dtype=np.float64)
+    gates = np.stack([np.asarray(v, dtype=np.float64).reshape(len(a)) for v in (threshold, moving_threshold, noise_floor)])
+    return _robust_fit(a, b, gates, cfg, _settings(cfg, a.shape[1]), rng, prediction)
+
+
+def _robust_fit(a: np.ndarray, b: np.ndarray, gates: np.ndarray, cfg: DopplerConfig, settings: np.ndarray,
+                rng: np.random.Generator, prediction: np.ndarray | None) -> DopplerFit:
+    """:func:`robust_linear_fit` with the gates stacked (3, N) and ``settings`` (:func:`_settings`) given:
+    ``a`` (N, p) and ``gates`` C-contiguous float64."""
     n, p = a.shape
-    rows = [np.ascontiguousarray(v, dtype=np.float64) for v in (b, threshold, moving_threshold, noise_floor)]
-    need = max(cfg.min_points, p + 1)
-    seeded = prediction is not None and np.isfinite(prediction).all()
-    x0 = np.asarray(prediction, dtype=np.float64).reshape(p).copy() if seeded else np.zeros(p)
-    args = (float(cfg.prediction_tolerance), int(cfg.refine_iterations), int(need), float(cfg.prediction_min_fraction),
-            float(cfg.min_inlier_fraction), float(cfg.min_spread))
-    out = _fit_kernel(a, *rows, x0, _SEED if seeded else _SCREEN, *args)
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    x0 = np.zeros(p) if prediction is None else np.array(prediction, dtype=np.float64).reshape(p)
+    out = _fit_kernel(a, b, gates, x0, _SCREEN if prediction is None else _SEED, settings)
     predicted = out[0] != _RANSAC
     if out[0] == _RANSAC:
         valid = out[5]
         idx = np.flatnonzero(valid)
-        av, bv, thr = a[idx], rows[0][idx], rows[1][idx]
+        av, bv, thr = a[idx], b[idx], gates[0][idx]
         sets = _smallest(rng.random((cfg.ransac_hypotheses, len(idx))), p)   # (k, p) distinct rows
         x = _minimal_solves(av[sets], bv[sets])                               # (k', p)
         if len(x) == 0:
             return _refuse(n, valid, "degenerate geometry: every minimal set is singular")
         res = bv[None, :] - x @ av.T
         cost = np.minimum(res ** 2, thr[None, :] ** 2).sum(axis=1)            # MSAC
-        out = _fit_kernel(a, *rows, np.ascontiguousarray(x[int(np.argmin(cost))]), _HYPOTHESIS, *args)
+        out = _fit_kernel(a, b, gates, np.ascontiguousarray(x[int(np.argmin(cost))]), _HYPOTHESIS, settings)
     code, count, value, sol, cov, valid, residuals, inliers, moving = out
     if code == _OK:
         return DopplerFit(sol, cov, valid, residuals, inliers, moving, predicted=predicted)
-    m = int(valid.sum())
+    m, need = int(valid.sum()), int(settings[2])
     reason = {_FEW_POINTS: f"too few points: {count} valid, need {need}",
               _DEGENERATE: f"degenerate geometry: spread {value:.3f} < {cfg.min_spread}",
               _FEW_INLIERS: f"too few inliers: {count} of {m}, need {int(value)}",

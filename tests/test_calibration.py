@@ -180,3 +180,48 @@ def test_pipeline_learns_the_scale_in_a_room_and_not_in_a_corridor():
     assert rc["translation_scale"] == 1.0 and rc["translation_applied"] == 1.0
     last = corridor.frontend.candidates[-1]
     assert last.wheel_delta[0] == pytest.approx(last.odom[0] - corridor.frontend.candidates[-2].odom[0], rel=1e-12)
+
+
+def test_scalar_update_equals_the_matrix_form():
+    """The 1-D update (Doppler samples, ICP yaw) in scalars = the former 1 x 1 matrix form: the same
+    accept/reject decisions and sums to rounding, outliers and bad numbers included."""
+    rng = np.random.default_rng(5)
+    cfg = WheelCalibrationConfig(doppler_yaw=True, min_samples=10)
+    cal = WheelCalibration(cfg)
+    ref = {"translation": cal.translation.__class__(**vars(cal.translation)),
+           "yaw": cal.yaw.__class__(**vars(cal.yaw))}
+    floor = np.square(cfg.doppler_sigma_floor)
+
+    def matrix_add(s, w, meas, meas_cov, wheel_cov):       # the former WheelCalibration._add, verbatim
+        k, f = s.estimate, s.factor
+        resid_cov = meas_cov + k ** 2 * wheel_cov
+        resid = meas - k * w
+        gate_cov = f * resid_cov + np.outer(w, w) / s.information
+        if float(resid @ np.linalg.solve(gate_cov, resid)) > cfg.gate_chi2_1dof:
+            s.outliers += 1
+            return
+        lam_w = np.linalg.solve(resid_cov, w)
+        s.s_ww += float(w @ lam_w)
+        s.s_wm += float(meas @ lam_w)
+        s.s_mm += float(meas @ np.linalg.solve(resid_cov, meas))
+        s.dof += len(w)
+        s.accepted += 1
+
+    for i in range(400):
+        wheel = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-1.0, 1.0)])
+        cw = np.diag(rng.uniform(1e-5, 1e-3, 2))
+        cd = np.diag(rng.uniform(1e-4, 1e-3, 2))
+        dop = wheel * [1.01, 0.98] + rng.normal(0.0, 0.02, 2) + (rng.random(2) < 0.1) * rng.uniform(0.3, 0.6, 2)
+        cal.update_velocity(wheel, cw, dop, cd, 0.1 * i)
+        if abs(wheel[0]) >= cfg.min_speed:
+            matrix_add(ref["translation"], wheel[:1], dop[:1], cd[:1, :1] + floor[0], cw[:1, :1])
+        if abs(wheel[1]) >= cfg.min_yaw_rate:
+            matrix_add(ref["yaw"], wheel[1:], dop[1:], cd[1:, 1:] + floor[1], cw[1:, 1:])
+    cal.update_velocity([0.5, np.nan], np.eye(2), [0.5, 0.1], np.eye(2), 99.0)    # non-finite: ignored
+    for name in ("translation", "yaw"):
+        got, want = getattr(cal, name), ref[name]
+        assert (got.accepted, got.outliers, got.dof) == (want.accepted, want.outliers, want.dof)
+        assert got.outliers > 10 and got.accepted > 100
+        for field in ("s_ww", "s_wm", "s_mm"):
+            assert getattr(got, field) == pytest.approx(getattr(want, field), rel=1e-12)
+        assert got.moments() == (got.factor, got.information, got.estimate)

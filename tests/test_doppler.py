@@ -288,3 +288,45 @@ def test_wheel_seeded_lateral_solve_takes_a_two_component_prediction():
     assert seeded.predicted
     np.testing.assert_allclose(seeded.params, [0.42, -0.65, 0.05], atol=1e-9)
     np.testing.assert_allclose(seeded.params, fit.params, atol=1e-12)
+
+
+def test_scan_ego_motion_equals_ego_motion_on_the_same_rows():
+    """ScanEgoMotion (per-radar lever arms and gates, compiled rows) = ego_motion on per-point rows:
+    seeded and RANSAC, synthetic points invalid, the caller's directions untouched; a radar index past
+    the robot's radars is an IndexError."""
+    robot = load_robot("thesis_3radar")
+    rng = np.random.default_rng(12)
+    frames = frames_for(robot, 0.4, 0.2, rng, n=25)
+    parts = []
+    for k, frame in enumerate(frames):
+        ext = robot.extrinsic(frame.sensor)
+        n = len(frame.points)
+        parts.append(MergedScan(0.0, frame.points[:, :3] @ ext[:3, :3].T + ext[:3, 3], np.tile(ext[:3, 3], (n, 1)),
+                                np.full(n, k), frame.points[:, 3] + rng.normal(0.0, 0.05, n), np.zeros(n)))
+    scan = MergedScan.concatenate(0.0, parts)
+    scan.doppler[:6] += 1.2
+    synthetic = np.zeros(len(scan), bool)
+    synthetic[[7, 40]] = True
+    scan = MergedScan(0.0, scan.points, scan.origin, scan.radar, scan.doppler, scan.snr, synthetic=synthetic)
+    dirs = dp.scan_directions(scan)
+    kept = dirs.copy()
+    lever = np.array([robot.extrinsic(r.name)[:3, 3] for r in robot.radars])[scan.radar]
+    res = dp.radar_resolutions(robot, CFG)[scan.radar]
+    masked = dirs.copy()
+    masked[synthetic] = np.nan
+    solver = dp.ScanEgoMotion(robot, CFG)
+    for prediction in (np.array([0.4, 0.2]), None):
+        fit = solver(scan, np.random.default_rng(3), prediction, dirs)
+        ref = dp.ego_motion(masked, lever, scan.doppler, res, CFG, np.random.default_rng(3), prediction)
+        assert fit.ok and fit.predicted == (prediction is not None) and not fit.valid[[7, 40]].any()
+        for name in ("params", "covariance", "valid", "inliers", "moving"):
+            np.testing.assert_array_equal(getattr(fit, name), getattr(ref, name))
+        np.testing.assert_array_equal(fit.residuals, ref.residuals)
+        assert fit.moving[:6].all() and fit.moving.sum() == 6
+    np.testing.assert_array_equal(dirs, kept)
+    np.testing.assert_array_equal(dp.ego_motion_from_scan(scan, robot, CFG, np.random.default_rng(3)).params,
+                                  solver(scan, np.random.default_rng(3)).params)
+    bad = MergedScan(0.0, scan.points, scan.origin, np.where(np.arange(len(scan)) == 3, 5, scan.radar),
+                     scan.doppler, scan.snr)
+    with pytest.raises(IndexError):
+        solver(bad, rng)

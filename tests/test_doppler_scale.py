@@ -148,3 +148,35 @@ def test_speed_only_fit_refuses_too_few_points():
     scan = _one_radar_scan(rng, robot, 0.2, 0.0, n=3)
     fit = speed_given_yaw_rate(scan, np.zeros((1, 3)), np.array([0.1]), 0.0, 0.0, DopplerConfig(), rng)
     assert not fit.ok and "too few" in fit.reason
+
+
+def test_compiled_em_step_equals_the_einsum_form():
+    """add_and_ratio (one compiled kernel) = the former numpy histogram + einsum EM step, scan by scan:
+    counts exactly, weights, table and ratios to rounding (three radars, one without a window)."""
+    rng = np.random.default_rng(4)
+    prior = ElevationPrior([WINDOW, (-0.3, 0.1), (0.0, 0.0)], SIGMA)
+    counts, w, table = prior.counts.copy(), prior.weights.copy(), np.ones_like(prior.counts)
+    bins = prior.counts.shape[1]
+    for _ in range(60):
+        n = int(rng.integers(0, 40))
+        radar = rng.integers(0, 3, n)
+        e_m = rng.uniform(-0.35, 0.15, n)
+        e_m[rng.random(n) < 0.05] = np.nan
+        got = prior.add_and_ratio(e_m, radar)
+        pos = (e_m - prior._lo[radar]) / prior._width[radar]                  # the former numpy form
+        ok = (pos >= 0.0) & (pos <= bins) & prior.active[radar]
+        idx = np.minimum(pos[ok].astype(np.int64), bins - 1)
+        counts += np.bincount(radar[ok] * bins + idx, minlength=3 * bins).reshape(3, bins)
+        denom = np.maximum(np.einsum("rbk,rk->rb", prior._bin_lik, w), 1e-300)
+        table = np.einsum("rbk,rk->rb", prior._bin_lik, w * prior._cos) / denom / prior._centre_cos
+        totals = counts.sum(axis=1, keepdims=True)
+        w = np.where(totals > 0, w * np.einsum("rb,rbk->rk", counts / denom, prior._bin_lik) / np.maximum(totals, 1.0), w)
+        want = np.ones(n)
+        want[ok] = table[radar[ok], idx]
+        np.testing.assert_array_equal(prior.counts, counts)
+        np.testing.assert_allclose(prior.weights, w, rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert prior.counts[2].sum() == 0 and prior.counts[:2].sum() > 300
+    with pytest.raises(IndexError):
+        prior.add(np.array([-0.1]), np.array([3]))
+    assert prior.counts.sum() == counts.sum()                                  # nothing counted
