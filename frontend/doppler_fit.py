@@ -21,6 +21,9 @@ from mmwave_slam.frontend.config import DopplerConfig
 from mmwave_slam.jit import kernel
 
 _SINGULAR = 1e-9       # |det| of a minimal set below this: no unique solution (numerical guard)
+_PINV_RCOND = 1e-13    # eigenvalue of a Gram matrix below this share of the largest: zero (rounding level)
+_JACOBI_TINY = 1e-18   # off-diagonal below this share of its diagonal geometric mean: zero (Jacobi converged)
+_JACOBI_SWEEPS = 30    # bound on the Jacobi sweeps (p <= 3 converges in ~4)
 
 # _fit_kernel modes and outcomes (ints: the kernel is compiled)
 _SCREEN, _SEED, _HYPOTHESIS = 0, 1, 2
@@ -64,6 +67,43 @@ def _refuse(n: int, valid: np.ndarray, reason: str) -> DopplerFit:
 
 
 @kernel
+def _sym_eig(gram: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (p,) and eigenvectors (columns of a p x p matrix) of a small symmetric matrix by
+    cyclic Jacobi rotations (accurate to rounding for p <= 3; no LAPACK in the compiled kernels: they
+    compile and load several times faster)."""
+    p = gram.shape[0]
+    a, v = gram.copy(), np.eye(p)
+    for _ in range(_JACOBI_SWEEPS):
+        rotated = False
+        for i in range(p - 1):
+            for j in range(i + 1, p):
+                if abs(a[i, j]) <= _JACOBI_TINY * math.sqrt(abs(a[i, i] * a[j, j])):
+                    a[i, j] = a[j, i] = 0.0
+                    continue
+                rotated = True
+                theta = (a[j, j] - a[i, i]) / (2.0 * a[i, j])
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0)) if abs(theta) < 1e150 else 0.5 / abs(theta)
+                t = t if theta >= 0.0 else -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                sn = t * c
+                for k in range(p):                  # columns i, j of a and v: a J, v J
+                    aki, akj = a[k, i], a[k, j]
+                    a[k, i], a[k, j] = c * aki - sn * akj, sn * aki + c * akj
+                    vki, vkj = v[k, i], v[k, j]
+                    v[k, i], v[k, j] = c * vki - sn * vkj, sn * vki + c * vkj
+                for k in range(p):                  # rows i, j: J^T (a J)
+                    aik, ajk = a[i, k], a[j, k]
+                    a[i, k], a[j, k] = c * aik - sn * ajk, sn * aik + c * ajk
+                a[i, j] = a[j, i] = 0.0
+        if not rotated:
+            break
+    w = np.empty(p)
+    for i in range(p):
+        w[i] = a[i, i]
+    return w, v
+
+
+@kernel
 def _spread(gram: np.ndarray, rows: int) -> float:
     """Smallest singular value of a design matrix over sqrt(rows): ~ the angular spread (rad), from
     its p x p Gram matrix ``gram`` (the same value as the SVD of the tall matrix, far cheaper; 2 x 2
@@ -72,7 +112,7 @@ def _spread(gram: np.ndarray, rows: int) -> float:
         a, b, c = float(gram[0, 0]), float(gram[0, 1]), float(gram[1, 1])
         low = 0.5 * (a + c) - math.hypot(0.5 * (a - c), b)
     else:
-        low = float(np.linalg.eigvalsh(gram)[0])
+        low = float(np.min(_sym_eig(gram)[0]))
     return math.sqrt(max(low, 0.0) / rows)
 
 
@@ -91,6 +131,24 @@ def _gram(a: np.ndarray, b: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, n
 
 
 @kernel
+def _pinv_apply(gram: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``pinv(gram) @ rhs`` for a symmetric positive semi-definite ``gram``: eigenvalues at the rounding
+    level of the largest (``_PINV_RCOND``) count as zero. With ``gram = A^T A``, ``rhs = A^T b`` it is
+    the minimum-norm least-squares solution of ``A x = b`` (numpy.linalg.lstsq's)."""
+    w, v = _sym_eig(gram)
+    cut = _PINV_RCOND * np.max(np.abs(w)) if len(w) else 0.0
+    out = np.zeros(len(rhs))
+    for i in range(len(w)):
+        if w[i] > cut:
+            proj = 0.0
+            for k in range(len(rhs)):
+                proj += v[k, i] * rhs[k]
+            for k in range(len(rhs)):
+                out[k] += v[k, i] * (proj / w[i])
+    return out
+
+
+@kernel
 def _solve_rows(a: np.ndarray, b: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """:func:`normal_solve` over the rows where ``rows`` is True."""
     gram, rhs = _gram(a, b, rows)
@@ -104,23 +162,21 @@ def _solve_rows(a: np.ndarray, b: np.ndarray, rows: np.ndarray) -> np.ndarray:
             out[0] = (gram[1, 1] * rhs[0] - gram[0, 1] * rhs[1]) / det
             out[1] = (gram[0, 0] * rhs[1] - gram[1, 0] * rhs[0]) / det
             return out
-    try:
-        return np.linalg.solve(gram, rhs)
-    except Exception:           # singular (numba cannot name LinAlgError)
-        pass
-    return np.linalg.lstsq(a[rows], b[rows], rcond=-1.0)[0]
+    return _pinv_apply(gram, rhs)
 
 
 def normal_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Least squares ``a @ x = b`` by the normal equations (``a`` full rank: its spread was checked
-    or its rows are a consensus set), 1 x 1 and 2 x 2 in closed form; lstsq when they are singular."""
+    or its rows are a consensus set), 1 x 1 and 2 x 2 in closed form, else (3 unknowns, or singular)
+    by the eigen-decomposition of ``a^T a``: the minimum-norm solution, lstsq's, when singular."""
     a = np.ascontiguousarray(a, dtype=np.float64)
     return _solve_rows(a, np.ascontiguousarray(b, dtype=np.float64), np.ones(len(a), dtype=np.bool_))
 
 
 @kernel
 def _inverse(gram: np.ndarray) -> np.ndarray:
-    """Inverse of a non-singular Gram matrix (its spread was checked), 1 x 1 and 2 x 2 in closed form."""
+    """Inverse of a non-singular Gram matrix (its spread was checked), 1 x 1 and 2 x 2 in closed form,
+    larger ones from the eigen-decomposition."""
     p = gram.shape[0]
     if p == 1:
         return 1.0 / gram
@@ -130,7 +186,13 @@ def _inverse(gram: np.ndarray) -> np.ndarray:
         out[0, 0], out[0, 1] = gram[1, 1] / det, -gram[0, 1] / det
         out[1, 0], out[1, 1] = -gram[1, 0] / det, gram[0, 0] / det
         return out
-    return np.linalg.inv(gram)
+    w, v = _sym_eig(gram)
+    out = np.zeros((p, p))
+    for i in range(p):
+        for j in range(p):
+            for k in range(p):
+                out[i, j] += v[i, k] * (v[j, k] / w[k])
+    return out
 
 
 @kernel
@@ -151,11 +213,31 @@ def _refine(av: np.ndarray, bv: np.ndarray, thr: np.ndarray, sol: np.ndarray, in
     """``iterations`` rounds of least squares on the inliers ``inl`` and re-classification at ``thr``
     from the starting solution ``sol``; returns the solution and its inlier mask."""
     for _ in range(iterations):
-        if np.sum(inl) < len(sol):
+        if _count(inl) < len(sol):
             break
         sol = _solve_rows(av, bv, inl)
-        inl = np.abs(_residuals(av, bv, sol)) < thr
+        inl = _classify(av, bv, sol, thr)
     return sol, inl
+
+
+@kernel
+def _classify(a: np.ndarray, b: np.ndarray, x: np.ndarray, gate: np.ndarray) -> np.ndarray:
+    """``|b - a @ x| < gate`` (N, bool). (Loops, not array expressions, throughout the kernels: each
+    array expression is a loop numba compiles separately, which cost seconds of first-run compile.)"""
+    r = _residuals(a, b, x)
+    out = np.empty(len(r), dtype=np.bool_)
+    for i in range(len(r)):
+        out[i] = abs(r[i]) < gate[i]
+    return out
+
+
+@kernel
+def _count(mask: np.ndarray) -> int:
+    n = 0
+    for i in range(len(mask)):
+        if mask[i]:
+            n += 1
+    return n
 
 
 def _settings(cfg: DopplerConfig, p: int) -> np.ndarray:
@@ -188,19 +270,26 @@ def _fit_kernel(a, b, gates, x0, mode, settings):
         for j in range(p):
             ok = ok and math.isfinite(a[i, j])
         valid[i] = ok
-    residuals = np.full(n, np.nan)
+    residuals = np.empty(n)
+    residuals[:] = np.nan
     inliers = np.zeros(n, dtype=np.bool_)
     moving = np.zeros(n, dtype=np.bool_)
     sol, cov = x0.copy(), np.zeros((p, p))
-    idx = np.flatnonzero(valid)
-    m = len(idx)
+    m = _count(valid)
     if m < need:
         return _FEW_POINTS, m, 0.0, sol, cov, valid, residuals, inliers, moving
-    av, bv, tv = a[idx], b[idx], thr[idx]
+    idx = np.empty(m, dtype=np.int64)                  # the valid rows, compacted
+    av, bv, tv = np.empty((m, p)), np.empty(m), np.empty(m)
+    m = 0
+    for i in range(n):
+        if valid[i]:
+            idx[m], bv[m], tv[m] = i, b[i], thr[i]
+            for j in range(p):
+                av[m, j] = a[i, j]
+            m += 1
     spread = _spread(_gram(av, bv, np.ones(m, dtype=np.bool_))[0], m)
     if spread < min_spread or mode == _SCREEN:
         return _DEGENERATE if spread < min_spread else _RANSAC, m, spread, sol, cov, valid, residuals, inliers, moving
-    r0 = np.abs(_residuals(av, bv, x0))
     if mode == _SEED:
         gate = np.empty(m)
         for i in range(m):
@@ -208,18 +297,20 @@ def _fit_kernel(a, b, gates, x0, mode, settings):
             for j in range(p):
                 s += abs(av[i, j]) * abs(x0[j])
             gate[i] = tv[i] + tolerance * s
-        sol, inl = _refine(av, bv, tv, x0, r0 < gate, iterations)
-        accept = np.sum(inl) >= max(need, min_fraction * m)
-        if accept:
-            drift = np.abs(_residuals(av, np.zeros(m), sol - x0))          # |a (sol - x0)|
-            for i in range(m):
-                if inl[i] and not drift[i] < gate[i]:
-                    accept = False
+        sol, inl = _refine(av, bv, tv, x0, _classify(av, bv, x0, gate), iterations)
+        accept = _count(inl) >= max(need, min_fraction * m)
+        drift = sol.copy()
+        for j in range(p):
+            drift[j] -= x0[j]
+        still = _classify(av, np.zeros(m), drift, gate)                  # |a (sol - x0)| < gate
+        for i in range(m):
+            if inl[i] and not still[i]:
+                accept = False
         if not accept:         # the wheels do not explain the rows (slip, stale): RANSAC
             return _RANSAC, m, spread, x0.copy(), cov, valid, residuals, inliers, moving
     else:
-        sol, inl = _refine(av, bv, tv, x0, r0 < tv, iterations)
-    n_in = int(np.sum(inl))
+        sol, inl = _refine(av, bv, tv, x0, _classify(av, bv, x0, tv), iterations)
+    n_in = _count(inl)
     need_in = max(need, int(math.ceil(min_inlier_fraction * m)))
     if n_in < need_in:
         return _FEW_INLIERS, n_in, float(need_in), sol, cov, valid, residuals, inliers, moving
@@ -234,7 +325,10 @@ def _fit_kernel(a, b, gates, x0, mode, settings):
             ss += res[i] * res[i]
             floor2 += noise_floor[idx[i]] ** 2
     sigma2 = max(ss / max(n_in - p, 1), floor2 / n_in)
-    cov = sigma2 * _inverse(gram_in)
+    cov = _inverse(gram_in)
+    for j in range(p):
+        for k in range(p):
+            cov[j, k] *= sigma2
     for i in range(m):
         k = idx[i]
         residuals[k], inliers[k] = res[i], inl[i]

@@ -330,3 +330,25 @@ def test_scan_ego_motion_equals_ego_motion_on_the_same_rows():
                      scan.doppler, scan.snr)
     with pytest.raises(IndexError):
         solver(bad, rng)
+
+
+def test_kernel_linear_algebra_matches_numpy_for_three_unknowns_and_singular_systems():
+    """The compiled fit has no LAPACK: 3 x 3 Gram matrices go through Jacobi rotations. Their smallest
+    eigenvalue, inverse and the normal solve equal numpy's; rank-deficient systems give lstsq's
+    minimum-norm solution (p = 1, 2, 3)."""
+    from mmwave_slam.frontend.doppler_fit import _inverse, _sym_eig
+    rng = np.random.default_rng(8)
+    for _ in range(50):
+        a = rng.normal(size=(int(rng.integers(4, 40)), 3)) * rng.uniform(0.05, 3.0, 3)
+        gram = a.T @ a
+        w, v = _sym_eig(gram)
+        np.testing.assert_allclose(np.sort(w), np.linalg.eigvalsh(gram), rtol=1e-11, atol=1e-13 * w.max())
+        np.testing.assert_allclose(v @ np.diag(w) @ v.T, gram, rtol=0, atol=1e-12 * w.max())
+        np.testing.assert_allclose(_inverse(gram), np.linalg.inv(gram), rtol=1e-9, atol=1e-12)
+    for cols in ([[1.0, 2.0, 3.0]], [[1.0, 2.0], [2.0, 4.0]], [[0.0]], [[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]):
+        basis = np.array(cols, dtype=float)                      # rows span < p dimensions
+        a = rng.normal(size=(12, len(basis))) @ basis
+        b = rng.normal(size=12)
+        x = dp.normal_solve(a, b)
+        np.testing.assert_allclose(x, np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-9, atol=1e-12)
+        assert dp._spread(a.T @ a, len(a)) < 1e-6
