@@ -48,12 +48,13 @@ _WEIGHT_FLOOR = 1e-300   # weights stay normal floats (subnormal arithmetic is ~
 
 
 @kernel
-def _add_and_em(e_m, radar, lo, width, active, counts, weights, bin_lik, cos, centre_cos):
+def _add_and_em(e_m, radar, lo, width, active, counts, weights, bin_lik, lik_by_node, cos, centre_cos):
     """:meth:`ElevationPrior.add_and_ratio` on the prior's arrays: ``counts`` (R, B) updated in place;
     returns (ratios (N,), new weights (R, K), new table (R, B), False), True last for a radar index
     out of range. The EM step does not form the (R, B, K) responsibilities; the table uses the
     weights before the step (one iteration behind); radars with no counts keep their weights; a weight
-    never falls below ``_WEIGHT_FLOOR``."""
+    never falls below ``_WEIGHT_FLOOR``. ``lik_by_node`` (R, K, B) is ``bin_lik`` (R, B, K) transposed:
+    each inner loop runs over contiguous memory."""
     n_r, n_b, n_k = bin_lik.shape
     n = len(e_m)
     ratio, idx = np.ones(n), np.full(n, -1)
@@ -77,8 +78,8 @@ def _add_and_em(e_m, radar, lo, width, active, counts, weights, bin_lik, cos, ce
         for k in range(n_k):
             w, wc = weights[r, k], weights[r, k] * cos[r, k]
             for b in range(n_b):
-                s[b] += bin_lik[r, b, k] * w
-                t[b] += bin_lik[r, b, k] * wc
+                s[b] += lik_by_node[r, k, b] * w
+                t[b] += lik_by_node[r, k, b] * wc
         total = 0.0
         for b in range(n_b):
             s[b] = max(s[b], 1e-300)                          # the denominator
@@ -149,6 +150,7 @@ class ElevationPrior:
         centres = lo[:, None] + self._width[:, None] * (np.arange(_BINS) + 0.5)   # (R, B)
         self._z = ndtr((hi[:, None] - self.nodes) / sigma) - ndtr((lo[:, None] - self.nodes) / sigma)
         self._bin_lik = np.exp(-0.5 * np.square((centres[:, :, None] - self.nodes[:, None, :]) / sigma)) / self._z[:, None, :]
+        self._lik_by_node = np.ascontiguousarray(self._bin_lik.transpose(0, 2, 1))
         self._cos = np.cos(self.nodes)
         self._centre_cos = np.ascontiguousarray(np.cos(centres))
         self.counts = np.zeros((len(win), _BINS))
@@ -162,7 +164,8 @@ class ElevationPrior:
         outside their window or of a radar without one get 1 and are not counted."""
         ratio, weights, table, bad = _add_and_em(
             np.ascontiguousarray(e_m, dtype=np.float64), np.ascontiguousarray(radar, dtype=np.int64), self._lo,
-            self._width, self.active, self.counts, self.weights, self._bin_lik, self._cos, self._centre_cos)
+            self._width, self.active, self.counts, self.weights, self._bin_lik, self._lik_by_node, self._cos,
+            self._centre_cos)
         if bad:
             raise IndexError(f"radar index out of range for {len(self.counts)} radars: {np.unique(radar)}")
         self.weights, self._table = weights, table
