@@ -99,7 +99,8 @@ def _add_and_em(e_m, radar, lo, width, active, counts, weights, bin_lik, lik_by_
 @kernel
 def _elevations(dirs, inliers, radar, rot_z):
     """Indices (M,) of the inliers with a finite direction and their measured elevations (M,) rad:
-    ``arcsin((R^T d)_z)``, ``rot_z`` (R, 3) the third column of each radar's rotation."""
+    ``arcsin((R^T d)_z)``, ``rot_z`` (R, 3) the third column of each radar's rotation; True last when
+    a radar index is out of range."""
     n = len(inliers)
     use, e_m = np.empty(n, dtype=np.int64), np.empty(n)
     m = 0
@@ -107,10 +108,12 @@ def _elevations(dirs, inliers, radar, rot_z):
         d0, d1, d2 = dirs[i, 0], dirs[i, 1], dirs[i, 2]
         if inliers[i] and math.isfinite(d0) and math.isfinite(d1) and math.isfinite(d2):
             k = radar[i]
+            if k < 0 or k >= rot_z.shape[0]:
+                return use[:0], e_m[:0], True
             z = rot_z[k, 0] * d0 + rot_z[k, 1] * d1 + rot_z[k, 2] * d2
             e_m[m], use[m] = math.asin(min(max(z, -1.0), 1.0)), i
             m += 1
-    return use[:m], e_m[:m]
+    return use[:m], e_m[:m], False
 
 
 @kernel
@@ -209,7 +212,11 @@ class DopplerSpeed:
             return None
         dirs = np.ascontiguousarray(scan_directions(scan) if directions is None else directions, dtype=np.float64)
         radar = np.ascontiguousarray(scan.radar, dtype=np.int64)
-        use, e_m = _elevations(dirs, fit.inliers, radar, self._rot_z)
+        if not (len(dirs) == len(radar) == len(fit.inliers)) or dirs.shape[1:] != (3,):
+            raise ValueError(f"scan has {len(radar)} points, fit {len(fit.inliers)}, directions {dirs.shape}")
+        use, e_m, bad = _elevations(dirs, fit.inliers, radar, self._rot_z)
+        if bad:
+            raise IndexError(f"scan.radar indexes {len(self._rot_z)} radars, got {np.unique(radar)}")
         if len(use) < 3:
             return None
         ratio = self.prior.add_and_ratio(e_m, radar[use])

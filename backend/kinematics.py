@@ -219,6 +219,8 @@ def _increment_covariance_lists(dts: list[float], wls: list[float], wrs: list[fl
                                 noise_density: float, slip_variance: float,
                                 method: Method) -> tuple[np.ndarray, np.ndarray]:
     """:func:`increment_covariance` on Python lists of floats (steps dt s, wheel rates rad/s)."""
+    if not len(dts) == len(wls) == len(wrs):
+        raise ValueError(f"steps and wheel rates differ in length: {len(dts)}, {len(wls)}, {len(wrs)}")
     end, cov = _increment_covariance_kernel(np.array(dts, dtype=np.float64), np.array(wls, dtype=np.float64),
                                             np.array(wrs, dtype=np.float64), r, b, float(noise_density) ** 2,
                                             float(slip_variance), _method_code(method))

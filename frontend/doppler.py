@@ -109,8 +109,10 @@ def _design(directions: np.ndarray, levers: np.ndarray, lateral: bool) -> np.nda
 def ego_design(directions: np.ndarray, levers: np.ndarray, lateral: bool) -> np.ndarray:
     """Rows of ``v_r = A @ (v, w[, v_y])`` for static points: unit directions (N, 3) and the
     lever arms (N, 3) m of the radars that saw them, both in ``base_link`` (planar base motion)."""
-    return _design(np.ascontiguousarray(directions, dtype=np.float64),
-                   np.ascontiguousarray(levers, dtype=np.float64), bool(lateral))
+    d, lev = np.ascontiguousarray(directions, dtype=np.float64), np.ascontiguousarray(levers, dtype=np.float64)
+    if d.ndim != 2 or d.shape[1] < 2 or lev.ndim != 2 or lev.shape[1] < 2 or len(lev) != len(d):
+        raise ValueError(f"directions and levers must be N x 3 alike, got {d.shape} and {lev.shape}")
+    return _design(d, lev, bool(lateral))
 
 
 def _full_prediction(prediction: np.ndarray | None, cfg: DopplerConfig) -> np.ndarray | None:
@@ -219,6 +221,8 @@ class ScanEgoMotion:
                  directions: np.ndarray | None = None) -> DopplerFit:
         """The fit of ``scan`` (see :func:`ego_motion_from_scan`)."""
         dirs = scan_directions(scan) if directions is None else np.ascontiguousarray(directions, dtype=np.float64)
+        if dirs.shape != (len(scan), 3):
+            raise ValueError(f"directions must be {len(scan)} x 3 (the scan's points), got {dirs.shape}")
         a, gates, bad = _scan_rows(dirs, np.ascontiguousarray(scan.radar), np.ascontiguousarray(scan.synthetic),
                                    self.levers, self.gates, bool(self.cfg.estimate_lateral))
         if bad:

@@ -389,6 +389,8 @@ def _robust_fit(a: np.ndarray, b: np.ndarray, gates: np.ndarray, cfg: DopplerCon
     ``a`` (N, p) and ``gates`` C-contiguous float64."""
     n, p = a.shape
     b = np.ascontiguousarray(b, dtype=np.float64)
+    if b.shape != (n,) or gates.shape != (3, n):
+        raise ValueError(f"a is {a.shape}: b must be ({n},) and the gates (3, {n}), got {b.shape} and {gates.shape}")
     x0 = np.zeros(p) if prediction is None else np.array(prediction, dtype=np.float64).reshape(p)
     out = _fit_kernel(a, b, gates, x0, _SCREEN if prediction is None else _SEED, settings)
     predicted = out[0] != _RANSAC

@@ -330,6 +330,13 @@ def test_scan_ego_motion_equals_ego_motion_on_the_same_rows():
                      scan.doppler, scan.snr)
     with pytest.raises(IndexError):
         solver(bad, rng)
+    with pytest.raises(ValueError, match="directions"):        # the kernels do not check bounds: the wrappers do
+        solver(scan, rng, directions=dirs[:-1])
+    a = dp.ego_design(masked, lever, False)
+    with pytest.raises(ValueError, match="b must be"):
+        dp.robust_linear_fit(a, scan.doppler[:-1], res, res, res, CFG, rng)
+    with pytest.raises(ValueError, match="levers"):
+        dp.ego_design(masked, lever[:-1], False)
 
 
 def test_kernel_linear_algebra_matches_numpy_for_three_unknowns_and_singular_systems():
