@@ -288,3 +288,74 @@ def test_wheel_seeded_lateral_solve_takes_a_two_component_prediction():
     assert seeded.predicted
     np.testing.assert_allclose(seeded.params, [0.42, -0.65, 0.05], atol=1e-9)
     np.testing.assert_allclose(seeded.params, fit.params, atol=1e-12)
+
+
+def test_scan_ego_motion_equals_ego_motion_on_the_same_rows():
+    """ScanEgoMotion (per-radar lever arms and gates, compiled rows) = ego_motion on per-point rows:
+    seeded and RANSAC, synthetic points invalid, the caller's directions untouched; a radar index past
+    the robot's radars is an IndexError."""
+    robot = load_robot("thesis_3radar")
+    rng = np.random.default_rng(12)
+    frames = frames_for(robot, 0.4, 0.2, rng, n=25)
+    parts = []
+    for k, frame in enumerate(frames):
+        ext = robot.extrinsic(frame.sensor)
+        n = len(frame.points)
+        parts.append(MergedScan(0.0, frame.points[:, :3] @ ext[:3, :3].T + ext[:3, 3], np.tile(ext[:3, 3], (n, 1)),
+                                np.full(n, k), frame.points[:, 3] + rng.normal(0.0, 0.05, n), np.zeros(n)))
+    scan = MergedScan.concatenate(0.0, parts)
+    scan.doppler[:6] += 1.2
+    synthetic = np.zeros(len(scan), bool)
+    synthetic[[7, 40]] = True
+    scan = MergedScan(0.0, scan.points, scan.origin, scan.radar, scan.doppler, scan.snr, synthetic=synthetic)
+    dirs = dp.scan_directions(scan)
+    kept = dirs.copy()
+    lever = np.array([robot.extrinsic(r.name)[:3, 3] for r in robot.radars])[scan.radar]
+    res = dp.radar_resolutions(robot, CFG)[scan.radar]
+    masked = dirs.copy()
+    masked[synthetic] = np.nan
+    solver = dp.ScanEgoMotion(robot, CFG)
+    for prediction in (np.array([0.4, 0.2]), None):
+        fit = solver(scan, np.random.default_rng(3), prediction, dirs)
+        ref = dp.ego_motion(masked, lever, scan.doppler, res, CFG, np.random.default_rng(3), prediction)
+        assert fit.ok and fit.predicted == (prediction is not None) and not fit.valid[[7, 40]].any()
+        for name in ("params", "covariance", "valid", "inliers", "moving"):
+            np.testing.assert_array_equal(getattr(fit, name), getattr(ref, name))
+        np.testing.assert_array_equal(fit.residuals, ref.residuals)
+        assert fit.moving[:6].all() and fit.moving.sum() == 6
+    np.testing.assert_array_equal(dirs, kept)
+    np.testing.assert_array_equal(dp.ego_motion_from_scan(scan, robot, CFG, np.random.default_rng(3)).params,
+                                  solver(scan, np.random.default_rng(3)).params)
+    bad = MergedScan(0.0, scan.points, scan.origin, np.where(np.arange(len(scan)) == 3, 5, scan.radar),
+                     scan.doppler, scan.snr)
+    with pytest.raises(IndexError):
+        solver(bad, rng)
+    with pytest.raises(ValueError, match="directions"):        # the kernels do not check bounds: the wrappers do
+        solver(scan, rng, directions=dirs[:-1])
+    a = dp.ego_design(masked, lever, False)
+    with pytest.raises(ValueError, match="b must be"):
+        dp.robust_linear_fit(a, scan.doppler[:-1], res, res, res, CFG, rng)
+    with pytest.raises(ValueError, match="levers"):
+        dp.ego_design(masked, lever[:-1], False)
+
+
+def test_kernel_linear_algebra_matches_numpy_for_three_unknowns_and_singular_systems():
+    """The compiled fit has no LAPACK: 3 x 3 Gram matrices go through Jacobi rotations. Their smallest
+    eigenvalue, inverse and the normal solve equal numpy's; rank-deficient systems give lstsq's
+    minimum-norm solution (p = 1, 2, 3)."""
+    from mmwave_slam.frontend.doppler_fit import _inverse, _sym_eig
+    rng = np.random.default_rng(8)
+    for _ in range(50):
+        a = rng.normal(size=(int(rng.integers(4, 40)), 3)) * rng.uniform(0.05, 3.0, 3)
+        gram = a.T @ a
+        w, v = _sym_eig(gram)
+        np.testing.assert_allclose(np.sort(w), np.linalg.eigvalsh(gram), rtol=1e-11, atol=1e-13 * w.max())
+        np.testing.assert_allclose(v @ np.diag(w) @ v.T, gram, rtol=0, atol=1e-12 * w.max())
+        np.testing.assert_allclose(_inverse(gram), np.linalg.inv(gram), rtol=1e-9, atol=1e-12)
+    for cols in ([[1.0, 2.0, 3.0]], [[1.0, 2.0], [2.0, 4.0]], [[0.0]], [[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]):
+        basis = np.array(cols, dtype=float)                      # rows span < p dimensions
+        a = rng.normal(size=(12, len(basis))) @ basis
+        b = rng.normal(size=12)
+        x = dp.normal_solve(a, b)
+        np.testing.assert_allclose(x, np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-9, atol=1e-12)
+        assert dp._spread(a.T @ a, len(a)) < 1e-6
