@@ -7,12 +7,15 @@ Points are numpy arrays; a planar pose is ``(x m, y m, yaw rad)`` in REP-103. ``
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from mmwave_slam.configs.robot import Robot
-from mmwave_slam.io.events import DOPPLER, SNR, X, Z
+from mmwave_slam.io.events import DOPPLER, SNR, X, Y, Z
+from mmwave_slam.jit import kernel
 
 #: Reasons a radar point is dropped by :meth:`RadarGeometry.apply` (keys of its counts).
 DROP_REASONS = ("non_finite", "range", "height")
@@ -23,8 +26,20 @@ def wrap_angle(a):
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
+def wrap_angle_scalar(a: float) -> float:
+    """:func:`wrap_angle` of one angle (rad) as a Python float (the same arithmetic, no numpy)."""
+    return (float(a) + math.pi) % (2.0 * math.pi) - math.pi
+
+
 def relative_pose(a, b) -> np.ndarray:
-    """Pose ``b`` expressed in the frame of pose ``a`` (both (x, y, yaw) in one frame); yaw wrapped."""
+    """Pose ``b`` expressed in the frame of pose ``a`` (both (x, y, yaw) in one frame); yaw wrapped.
+    Either may be a batch (..., 3); two single poses take scalar math (no numpy per component)."""
+    if np.ndim(a) == 1 and np.ndim(b) == 1 and len(a) == 3 and len(b) == 3:
+        ax, ay, ayaw = (float(v) for v in a)
+        bx, by, byaw = (float(v) for v in b)
+        c, s = math.cos(ayaw), math.sin(ayaw)
+        dx, dy = bx - ax, by - ay
+        return np.array([c * dx + s * dy, -s * dx + c * dy, wrap_angle_scalar(byaw - ayaw)])
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
@@ -71,23 +86,21 @@ def _compose_chain(inc: np.ndarray, start: np.ndarray) -> np.ndarray:
 def se2(pose) -> np.ndarray:
     """3 x 3 homogeneous transform of the planar pose (x, y, yaw)."""
     x, y, yaw = (float(v) for v in pose)
-    c, s = np.cos(yaw), np.sin(yaw)
+    c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
 
 
 def se2_pose(matrix: np.ndarray) -> np.ndarray:
     """(x, y, yaw) of a 3 x 3 (or the planar part of a 4 x 4) homogeneous transform."""
     m = np.asarray(matrix, dtype=np.float64)
-    return np.array([m[0, -1], m[1, -1], np.arctan2(m[1, 0], m[0, 0])])
+    return np.array([m[0, -1], m[1, -1], math.atan2(m[1, 0], m[0, 0])])
 
 
 def pose_to_matrix4(pose) -> np.ndarray:
     """4 x 4 transform of the planar pose (x, y, yaw) (z = roll = pitch = 0)."""
-    out = np.eye(4)
-    m = se2(pose)
-    out[:2, :2] = m[:2, :2]
-    out[:2, 3] = m[:2, 2]
-    return out
+    x, y, yaw = (float(v) for v in pose)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0, x], [s, c, 0.0, y], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
 
 
 def transform_xy(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -95,6 +108,33 @@ def transform_xy(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     out = np.array(points, dtype=np.float64, copy=True)
     out[:, :2] = points[:, :2] @ matrix[:2, :2].T + matrix[:2, 2]
     return out
+
+
+def transform_xy_blocks(matrices: np.ndarray, sizes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """:func:`transform_xy` of consecutive blocks of ``points`` (N, >=2): the first ``sizes[0]`` rows
+    by ``matrices[0]`` (3 x 3 planar), the next ``sizes[1]`` by ``matrices[1]``, ... (sum(sizes) = N)."""
+    matrices = np.ascontiguousarray(matrices, dtype=np.float64).reshape(-1, 3, 3)
+    sizes = np.asarray(sizes, dtype=np.int64)
+    if len(sizes) != len(matrices) or int(sizes.sum()) != len(points) or (sizes < 0).any():
+        raise ValueError(f"transform_xy_blocks: {len(matrices)} matrices, blocks {sizes.tolist()} for "
+                         f"{len(points)} points")
+    out = np.array(points, dtype=np.float64, copy=True, order="C")
+    _transform_blocks(matrices, sizes, out)
+    return out
+
+
+@kernel
+def _transform_blocks(matrices, sizes, out):
+    """In place: x, y of each block of rows of ``out`` moved by its planar matrix."""
+    row = 0
+    for f in range(sizes.shape[0]):
+        r00, r01, t0 = matrices[f, 0, 0], matrices[f, 0, 1], matrices[f, 0, 2]
+        r10, r11, t1 = matrices[f, 1, 0], matrices[f, 1, 1], matrices[f, 1, 2]
+        for r in range(row, row + sizes[f]):
+            x, y = out[r, 0], out[r, 1]
+            out[r, 0] = r00 * x + r01 * y + t0
+            out[r, 1] = r10 * x + r11 * y + t1
+        row += sizes[f]
 
 
 @dataclass(frozen=True)
@@ -135,33 +175,66 @@ def apply_frames(geometries: list[RadarGeometry], frames: list[np.ndarray], plan
     ``frames[i]`` (N_i x 5, radar frame of ``geometries[i]``); ``planar`` (F, 3, 3) a transform per
     frame applied to x, y in base_link after the extrinsic (the deskew to the merge time). Returns
     the kept points (M, 3) m, their (doppler, snr) columns (M, 2), the frame index of each kept
-    point (M,) and the drop counts summed over the frames (reasons :data:`DROP_REASONS`). One set
-    of array operations for all frames (a merge period holds one frame per radar or more).
+    point (M,) and the drop counts summed over the frames (reasons :data:`DROP_REASONS`). One
+    compiled pass over all points (a merge period holds one frame per radar or more).
     """
-    sizes = [len(f) for f in frames]
-    pts = np.concatenate([np.asarray(f, dtype=np.float64).reshape(-1, 5) for f in frames]) if frames else np.zeros((0, 5))
-    of = np.repeat(np.arange(len(frames)), sizes)
-    ext = np.array([g.extrinsic for g in geometries]).reshape(-1, 4, 4)
-    # per frame: the planar move after the extrinsic as one 3 x 4 transform (z is the extrinsic's exactly)
-    move = np.asarray(planar, dtype=np.float64).reshape(-1, 3, 3)
-    full = ext[:, :3, :].copy()
-    full[:, :2, :] = np.einsum("fij,fjk->fik", move[:, :2, :2], ext[:, :2, :])
-    full[:, :2, 3] += move[:, :2, 2]
-    window = np.array([g.range_window for g in geometries], dtype=np.float64).reshape(-1, 2)[of]
-    band = np.array([g.height_band for g in geometries], dtype=np.float64).reshape(-1, 2)[of]
-    finite = np.isfinite(pts[:, X:DOPPLER + 1]).all(axis=1)            # x, y, z and Doppler
-    rng = np.hypot(pts[:, 0], pts[:, 1])
-    in_range = (rng >= window[:, 0]) & (rng <= window[:, 1])
-    per_point = full[of]
-    xyz = np.einsum("nij,nj->ni", per_point[:, :, :3], pts[:, X:Z + 1]) + per_point[:, :, 3]
-    with np.errstate(invalid="ignore"):
-        in_band = (xyz[:, 2] >= band[:, 0]) & (xyz[:, 2] <= band[:, 1])
-    keep = finite & in_range & in_band
-    n_finite = int(np.count_nonzero(finite))
-    n_range = int(np.count_nonzero(finite & in_range))
-    counts = {"non_finite": len(pts) - n_finite, "range": n_finite - n_range, "height": n_range - int(np.count_nonzero(keep))}
-    kept = pts[keep]
-    return xyz[keep], kept[:, [DOPPLER, SNR]], of[keep], counts
+    move = np.ascontiguousarray(planar, dtype=np.float64).reshape(-1, 3, 3)
+    if not len(geometries) == len(frames) == len(move):
+        raise ValueError(f"apply_frames: {len(geometries)} geometries, {len(frames)} frames and {len(move)} "
+                         f"planar transforms; one of each per frame")
+    parts = [np.asarray(f, dtype=np.float64).reshape(-1, 5) for f in frames]
+    pts = np.concatenate(parts) if parts else np.zeros((0, 5))
+    sizes = np.array([len(f) for f in parts], dtype=np.int64)
+    ext = np.array([g.extrinsic for g in geometries], dtype=np.float64).reshape(-1, 4, 4)
+    gates = np.array([(*g.range_window, *g.height_band) for g in geometries], dtype=np.float64).reshape(-1, 4)
+    xyz, cols, of, counts = _apply_frames(pts, sizes, ext, move, gates)
+    return xyz, cols, of, dict(zip(DROP_REASONS, (int(c) for c in counts)))
+
+
+@kernel
+def _apply_frames(pts, sizes, ext, move, gates):
+    """Kernel of :func:`apply_frames`: ``pts`` (P, 5) the frames one after the other (``sizes`` (F,)
+    rows each), ``ext`` (F, 4, 4), ``move`` (F, 3, 3), ``gates`` (F, 4) = range window (lo, hi) m on
+    the radar-frame horizontal range, height band (lo, hi) m on base_link z. Drop counts in the
+    order of :data:`DROP_REASONS`: non-finite x, y, z or Doppler; outside the range window; outside
+    the height band (NaN SNR is kept)."""
+    n = pts.shape[0]
+    xyz = np.empty((n, 3))
+    cols = np.empty((n, 2))
+    of = np.empty(n, dtype=np.int64)
+    counts = np.zeros(3, dtype=np.int64)
+    full = np.empty((3, 4))
+    m, row = 0, 0
+    for f in range(sizes.shape[0]):
+        # the planar move after the extrinsic as one 3 x 4 transform (z is the extrinsic's exactly)
+        for i in range(2):
+            for j in range(4):
+                full[i, j] = move[f, i, 0] * ext[f, 0, j] + move[f, i, 1] * ext[f, 1, j]
+            full[i, 3] += move[f, i, 2]
+        for j in range(4):
+            full[2, j] = ext[f, 2, j]
+        lo, hi, bottom, top = gates[f, 0], gates[f, 1], gates[f, 2], gates[f, 3]
+        for r in range(row, row + sizes[f]):
+            x, y, z, dop = pts[r, X], pts[r, Y], pts[r, Z], pts[r, DOPPLER]
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(dop)):
+                counts[0] += 1
+                continue
+            rng = math.hypot(x, y)
+            if not (rng >= lo and rng <= hi):
+                counts[1] += 1
+                continue
+            zb = full[2, 0] * x + full[2, 1] * y + full[2, 2] * z + full[2, 3]
+            if not (zb >= bottom and zb <= top):
+                counts[2] += 1
+                continue
+            xyz[m, 0] = full[0, 0] * x + full[0, 1] * y + full[0, 2] * z + full[0, 3]
+            xyz[m, 1] = full[1, 0] * x + full[1, 1] * y + full[1, 2] * z + full[1, 3]
+            xyz[m, 2] = zb
+            cols[m, 0], cols[m, 1] = dop, pts[r, SNR]
+            of[m] = f
+            m += 1
+        row += sizes[f]
+    return xyz[:m].copy(), cols[:m].copy(), of[:m].copy(), counts
 
 
 def robot_geometry(robot: Robot) -> dict[str, RadarGeometry]:
@@ -169,3 +242,13 @@ def robot_geometry(robot: Robot) -> dict[str, RadarGeometry]:
     return {r.name: RadarGeometry(r.name, k, robot.extrinsic(r.name), tuple(r.range_window),
                                   tuple(r.height_band))
             for k, r in enumerate(robot.radars)}
+
+
+@functools.cache
+def warm_kernels() -> None:
+    """Load this module's compiled kernels (numba's on-disk cache; a compile on the very first run)
+    on tiny inputs, once per process. The frame path's owners (Merger, Accumulator) call it when
+    built, so no frame pays for it: the first kernel a process runs costs ~0.5 s CPU of numba
+    start-up, each further one a few ms."""
+    apply_frames([], [], np.zeros((0, 3, 3)))
+    transform_xy_blocks(np.zeros((0, 3, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 3)))

@@ -12,17 +12,20 @@ back to wheel odometry.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
 from kiss_icp.voxelization import voxel_down_sample
-from scipy.spatial import cKDTree
 
 from mmwave_slam.frontend.config import IcpConfig
-from mmwave_slam.frontend.geometry import compose_increments, pose_to_matrix4, relative_pose, se2_pose, wrap_angle
+from mmwave_slam.frontend.geometry import pose_to_matrix4, relative_pose, se2_pose, wrap_angle, wrap_angle_scalar
+from mmwave_slam.frontend.planar_grid import PlanarGrid
 from mmwave_slam.frontend.scan import MergedScan
+from mmwave_slam.jit import kernel
 
 #: Failure reasons of :class:`IcpStep` ("" = accepted).
 REASONS = ("too_few_points", "poor_overlap", "wheel_disagreement", "doppler_disagreement")
@@ -56,38 +59,86 @@ class IcpStep:
 
 def compose(pose, delta) -> np.ndarray:
     """Planar pose ``pose`` moved by ``delta`` expressed in its own frame (yaw wrapped)."""
-    out = compose_increments(np.asarray(delta, dtype=np.float64)[None, :], pose)[-1]
-    out[2] = wrap_angle(out[2])
-    return out
+    x, y, yaw = (float(v) for v in pose)
+    dx, dy, dyaw = (float(v) for v in delta)
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([x + (c * dx - s * dy), y + (s * dx + c * dy), wrap_angle_scalar(yaw + dyaw)])
 
 
-def line_normals(map_xy: np.ndarray, tree: cKDTree, query: np.ndarray, k: int, radius: float
+@kernel
+def _planar_points(points, moving, max_range):
+    """The static (not ``moving``), finite rows of ``points`` (N,3) within ``max_range`` (m) of the
+    origin in the plane, flattened to z = 0: (M,3)."""
+    out = np.empty((points.shape[0], 3))
+    m = 0
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        if moving[i] or not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+            continue
+        if math.hypot(x, y) <= max_range:
+            out[m, 0], out[m, 1], out[m, 2] = x, y, 0.0
+            m += 1
+    return out[:m].copy()
+
+
+def line_normals(map_xy: np.ndarray, tree, query: np.ndarray, k: int, radius: float
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals (M,2) of lines fitted to the map points near each query point (M,2), and the
-    linearity 1 - l_min/l_max of each fit (0 = no line, 1 = perfect line; 0 with < 3 neighbours)."""
+    linearity 1 - l_min/l_max of each fit (0 = no line, 1 = perfect line; 0 with < 3 neighbours).
+
+    ``tree`` indexes ``map_xy`` (m): a :class:`~mmwave_slam.frontend.planar_grid.PlanarGrid` or a
+    ``cKDTree``; the neighbours are its ``k`` nearest strictly within ``radius`` (m)."""
     k = min(k, len(map_xy))
-    dist, idx = tree.query(query, k=k, distance_upper_bound=radius)
-    dist, idx = dist.reshape(len(query), k), idx.reshape(len(query), k)
-    valid = np.isfinite(dist)
-    pts = map_xy[np.minimum(idx, len(map_xy) - 1)]
-    count = valid.sum(axis=1)
-    w = valid / np.maximum(count, 1)[:, None]
-    mean = np.einsum("mk,mkd->md", w, pts)
-    centred = (pts - mean[:, None, :]) * valid[..., None]
-    scale = 1.0 / np.maximum(count, 1)
-    a = np.einsum("mk,mk->m", centred[..., 0], centred[..., 0]) * scale     # the 2 x 2 scatter [[a, b], [b, c]]
-    b = np.einsum("mk,mk->m", centred[..., 0], centred[..., 1]) * scale
-    c = np.einsum("mk,mk->m", centred[..., 1], centred[..., 1]) * scale
-    mid, half = 0.5 * (a + c), np.hypot(0.5 * (a - c), b)
-    low, high = mid - half, mid + half                                      # eigenvalues, closed form
-    # eigenvector of ``low``: (b, low - a) or (low - c, b), whichever is the longer (better conditioned)
-    v1 = np.column_stack([b, low - a])
-    v2 = np.column_stack([low - c, b])
-    vec = np.where((np.einsum("md,md->m", v1, v1) >= np.einsum("md,md->m", v2, v2))[:, None], v1, v2)
-    norm = np.hypot(vec[:, 0], vec[:, 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        normals = np.where((norm > 0)[:, None], vec / norm[:, None], np.array([1.0, 0.0]))   # isotropic: any
-        linearity = np.where((count >= 3) & (high > 0), 1.0 - low / high, 0.0)
+    if k == 0 or len(query) == 0:
+        return np.tile([1.0, 0.0], (len(query), 1)), np.zeros(len(query))
+    _, idx = tree.query(query, k=k, distance_upper_bound=radius)
+    return _fit_lines(np.ascontiguousarray(map_xy, dtype=np.float64),
+                      np.ascontiguousarray(np.asarray(idx, dtype=np.int64).reshape(len(query), k)))
+
+
+@kernel
+def _fit_lines(map_xy, idx):
+    """Line fit to each row of neighbour indices ``idx`` (M, k) into ``map_xy`` (``len(map_xy)`` =
+    no neighbour): the eigenvector of the smaller eigenvalue of the 2 x 2 scatter, in closed form
+    (normals (M, 2); isotropic or empty: (1, 0)) and the linearity (M,) (0 with < 3 neighbours)."""
+    m, k = idx.shape
+    n_map = map_xy.shape[0]
+    normals = np.empty((m, 2))
+    linearity = np.zeros(m)
+    for q in range(m):
+        count, sx, sy = 0, 0.0, 0.0
+        for j in range(k):
+            i = idx[q, j]
+            if i < n_map:
+                count += 1
+                sx += map_xy[i, 0]
+                sy += map_xy[i, 1]
+        scale = 1.0 / max(count, 1)
+        mx, my = sx * scale, sy * scale
+        a, b, c = 0.0, 0.0, 0.0               # the 2 x 2 scatter [[a, b], [b, c]]
+        for j in range(k):
+            i = idx[q, j]
+            if i < n_map:
+                dx, dy = map_xy[i, 0] - mx, map_xy[i, 1] - my
+                a += dx * dx
+                b += dx * dy
+                c += dy * dy
+        a, b, c = a * scale, b * scale, c * scale
+        mid, half = 0.5 * (a + c), math.hypot(0.5 * (a - c), b)
+        low, high = mid - half, mid + half    # eigenvalues, closed form
+        # eigenvector of ``low``: (b, low - a) or (low - c, b), whichever is the longer (better conditioned)
+        v1x, v1y, v2x, v2y = b, low - a, low - c, b
+        if v1x * v1x + v1y * v1y >= v2x * v2x + v2y * v2y:
+            vx, vy = v1x, v1y
+        else:
+            vx, vy = v2x, v2y
+        norm = math.hypot(vx, vy)
+        if norm > 0.0:
+            normals[q, 0], normals[q, 1] = vx / norm, vy / norm
+        else:
+            normals[q, 0], normals[q, 1] = 1.0, 0.0     # isotropic: any
+        if count >= 3 and high > 0.0:
+            linearity[q] = 1.0 - low / high
     return normals, linearity
 
 
@@ -99,12 +150,43 @@ def point_to_line_covariance(source_world: np.ndarray, map_points: np.ndarray, n
     ``normals`` (N,2) the partners' line normals. The residual variance is the larger of the
     measured one and ``point_sigma**2`` (m^2); ``max_variance`` (3,) caps unconstrained directions.
     """
-    jac = _line_jacobian(source_world, pose, normals)
-    resid = np.einsum("nd,nd->n", normals, source_world - map_points)
-    dof = max(len(resid) - 3, 1)
-    sigma2 = max(point_sigma ** 2, float(resid @ resid) / dof)
-    info = jac.T @ jac / sigma2 + np.diag(1.0 / np.asarray(max_variance, dtype=np.float64))
-    return np.linalg.inv(info)
+    hessian, _, rr = _line_system(_f64(source_world), _f64(map_points), _f64(normals),
+                                  float(pose[0]), float(pose[1]), 0.0)
+    dof = max(len(source_world) - 3, 1)
+    sigma2 = max(point_sigma ** 2, rr / dof)
+    return np.linalg.inv(hessian / sigma2 + np.diag(1.0 / np.asarray(max_variance, dtype=np.float64)))
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+@kernel
+def _line_system(world, partners, normals, tx, ty, kernel_scale):
+    """Normal equations of the point-to-line residuals r = n.(p - m) of points ``world`` (N,2)
+    (map frame, pose translation (tx, ty) m) against ``partners`` (N,2) with ``normals`` (N,2):
+    (H = J^T W J (3,3), g = J^T W r (3,), sum of r^2), J the derivatives by (t_x, t_y, yaw) and
+    W the Geman-McClure weights (kernel_scale^2 / (kernel_scale^2 + r^2))^2, or 1 when
+    ``kernel_scale`` is 0."""
+    hessian = np.zeros((3, 3))
+    grad = np.zeros(3)
+    rr = 0.0
+    k2 = kernel_scale * kernel_scale
+    for i in range(world.shape[0]):
+        nx, ny = normals[i, 0], normals[i, 1]
+        px, py = world[i, 0], world[i, 1]
+        r = nx * (px - partners[i, 0]) + ny * (py - partners[i, 1])
+        jac = (nx, ny, -nx * (py - ty) + ny * (px - tx))
+        w = 1.0
+        if k2 > 0.0:
+            w = k2 / (k2 + r * r)
+            w = w * w
+        for a in range(3):
+            grad[a] += w * jac[a] * r
+            for b in range(3):
+                hessian[a, b] += w * jac[a] * jac[b]
+        rr += r * r
+    return hessian, grad, rr
 
 
 def difference(a, b) -> np.ndarray:
@@ -128,12 +210,11 @@ class IcpOdometry:
         self.local_map = VoxelHashMap(config.voxel_size, config.max_range, config.max_points_per_voxel)
         self.registration = Registration(config.max_iterations, config.convergence, max_num_threads=1)
         self.counts = {r: 0 for r in ("accepted", *REASONS)}
+        warm_kernels()
 
     def _planar(self, scan: MergedScan) -> np.ndarray:
-        keep = ~scan.moving & np.isfinite(scan.points).all(axis=1)
-        xy = scan.points[keep, :2]
-        xy = xy[np.hypot(xy[:, 0], xy[:, 1]) <= self.config.max_range]
-        pts = np.column_stack([xy, np.zeros(len(xy))])
+        pts = _planar_points(np.ascontiguousarray(scan.points, dtype=np.float64),
+                             np.ascontiguousarray(scan.moving, dtype=bool), self.config.max_range)
         return voxel_down_sample(pts, self.config.voxel_size * self.config.source_voxel_factor) if len(pts) else pts
 
     def register(self, scan: MergedScan, wheel_delta, wheel_cov,
@@ -192,43 +273,44 @@ class IcpOdometry:
         the increment from the previous pose, its covariance (that pose's frame), the number of
         correspondences and the share of scan points that have one."""
         cfg = self.config
-        map_xy = self.local_map.point_cloud()[:, :2]
-        tree = cKDTree(map_xy, balanced_tree=False, compact_nodes=False)   # ~2x cheaper build, same answers
-        lines = _MapLines(map_xy, tree, cfg.normal_neighbours, cfg.normal_radius, cfg.min_linearity)
-        damping = np.diag(cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64))
+        map_xy = np.ascontiguousarray(self.local_map.point_cloud()[:, :2])
+        grid = PlanarGrid(map_xy, cfg.voxel_size)      # about max_points_per_voxel points a cell
+        lines = _MapLines(map_xy, grid, cfg.normal_neighbours, cfg.normal_radius, cfg.min_linearity)
+        source = np.ascontiguousarray(source[:, :2])
         pose = np.array(aligned, dtype=np.float64)
         for _ in range(cfg.refine_iterations):
-            world, idx, use = self._correspond(source, pose, tree, lines)
-            n, part = lines.normals[idx[use]], map_xy[idx[use]]
+            world, idx, use = self._correspond(source, pose, grid, lines)
+            part = idx[use]
             if len(part) < 3:
                 break
-            jac = _line_jacobian(world[use], pose, n)
-            resid = np.einsum("nd,nd->n", n, world[use] - part)
-            weight = (cfg.kernel ** 2 / (cfg.kernel ** 2 + resid ** 2)) ** 2   # Geman-McClure, as kiss-icp
-            step = -np.linalg.solve(jac.T @ (weight[:, None] * jac) + damping, jac.T @ (weight * resid))
+            hessian, grad, _ = _line_system(world[use], map_xy[part], lines.normals[part], pose[0], pose[1],
+                                            cfg.kernel)     # Geman-McClure weights, as kiss-icp
+            damping = np.diag(cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64))
+            step = -np.linalg.solve(hessian + damping, grad)
             pose = pose + step
             pose[2] = wrap_angle(pose[2])
             if np.linalg.norm(step) < cfg.convergence:
                 break
-        world, idx, use = self._correspond(source, pose, tree, lines)
+        world, idx, use = self._correspond(source, pose, grid, lines)
         n_corr = int(np.count_nonzero(idx < len(map_xy)))
         delta = relative_pose(self.pose, pose)
-        if np.count_nonzero(use) < 3:
+        part = idx[use]
+        if len(part) < 3:
             return delta, np.diag(cfg.max_variance).astype(float), n_corr, n_corr / max(len(source), 1)
-        cov_map = point_to_line_covariance(world[use], map_xy[idx[use]], lines.normals[idx[use]], pose,
+        cov_map = point_to_line_covariance(world[use], map_xy[part], lines.normals[part], pose,
                                            cfg.point_sigma, cfg.max_variance)
         rot = np.eye(3)
         cp, sp = np.cos(self.pose[2]), np.sin(self.pose[2])
         rot[:2, :2] = [[cp, sp], [-sp, cp]]
         return delta, rot @ cov_map @ rot.T, n_corr, n_corr / len(source)
 
-    def _correspond(self, source: np.ndarray, pose: np.ndarray, tree: cKDTree, lines: "_MapLines"
+    def _correspond(self, source: np.ndarray, pose: np.ndarray, grid: PlanarGrid, lines: "_MapLines"
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Scan points in the map frame, index of each one's nearest map point (len(map) = none
-        within the gate) and the mask of those whose partner lies on a line."""
+        """Scan points ``source`` (N,2) in the map frame, index of each one's nearest map point
+        (len(map) = none within the gate) and the mask of those whose partner lies on a line."""
         c, s = np.cos(pose[2]), np.sin(pose[2])
-        world = source[:, :2] @ np.array([[c, s], [-s, c]]) + pose[:2]
-        _, idx = tree.query(world, distance_upper_bound=self.config.max_correspondence)
+        world = source @ np.array([[c, s], [-s, c]]) + pose[:2]
+        _, idx = grid.query(world, distance_upper_bound=self.config.max_correspondence)
         found = idx < len(lines.map_xy)
         use = np.zeros(len(idx), dtype=bool)
         use[found] = lines.on_line(idx[found])
@@ -238,9 +320,9 @@ class IcpOdometry:
 class _MapLines:
     """Line normals of local-map points, fitted only for the points that become ICP partners
     (a few hundred of the map's thousands) and cached; each fit is the one :func:`line_normals`
-    gives for that point over the whole map."""
+    gives for that point over the whole map (``tree`` indexes ``map_xy``, as there)."""
 
-    def __init__(self, map_xy: np.ndarray, tree: cKDTree, k: int, radius: float, min_linearity: float):
+    def __init__(self, map_xy: np.ndarray, tree, k: int, radius: float, min_linearity: float):
         self.map_xy, self.tree, self.k, self.radius, self.min_linearity = map_xy, tree, k, radius, min_linearity
         self.normals = np.full((len(map_xy), 2), np.nan)
         self.linearity = np.zeros(len(map_xy))
@@ -258,8 +340,14 @@ class _MapLines:
         return self.linearity[idx] >= self.min_linearity
 
 
-def _line_jacobian(world: np.ndarray, pose: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """(N,3) derivatives of point-to-line residuals n.(R p + t - m) by (t_x, t_y, yaw)."""
-    lever = world - np.asarray(pose[:2])
-    return np.column_stack([normals[:, 0], normals[:, 1],
-                            -normals[:, 0] * lever[:, 1] + normals[:, 1] * lever[:, 0]])
+@functools.cache
+def warm_kernels() -> None:
+    """Load the ICP's compiled kernels (numba's on-disk cache; a compile on the very first run) on
+    tiny inputs, once per process; :class:`IcpOdometry` calls it when built, so no keyframe pays
+    for it (see :func:`mmwave_slam.frontend.geometry.warm_kernels`)."""
+    xy = np.array([[0.0, 0.0], [1.0, 0.0]])
+    grid = PlanarGrid(xy, 1.0)
+    grid.query(xy, distance_upper_bound=1.0)
+    normals, _ = line_normals(xy, grid, xy, 2, 2.0)
+    point_to_line_covariance(xy, xy, normals, np.zeros(3), 0.1, (1.0, 1.0, 1.0))
+    _planar_points(np.zeros((1, 3)), np.zeros(1, dtype=bool), 1.0)

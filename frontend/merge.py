@@ -17,7 +17,8 @@ import numpy as np
 
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import AccumulateConfig, MergeConfig
-from mmwave_slam.frontend.geometry import DROP_REASONS, RadarGeometry, apply_frames, robot_geometry, transform_xy
+from mmwave_slam.frontend.geometry import (DROP_REASONS, RadarGeometry, apply_frames, robot_geometry,
+                                           transform_xy_blocks, warm_kernels)
 from mmwave_slam.frontend.scan import MergedScan
 from mmwave_slam.io.events import Event, RadarFrame, WheelSpeeds
 
@@ -64,6 +65,7 @@ class Merger:
         self.stats = MergeStats(frames={n: 0 for n in self.geometry}, silent_scans={n: 0 for n in self.geometry})
         self._start: float | None = None      # start of the open period
         self._pending: list[tuple[RadarFrame, RadarGeometry]] = []
+        warm_kernels()
 
     @property
     def window(self) -> tuple[float, float] | None:
@@ -117,22 +119,24 @@ class Merger:
 
     def _close(self, t_merge: float) -> MergedScan:
         pending, self._pending = self._pending, []
-        used, seen, moves = [], set(), []
+        used, seen, moves, origins = [], set(), [], []
         pose_m = None
         for frame, geo in pending:
             try:
                 if self.config.deskew:
                     pose_m = self.odometry.pose(t_merge) if pose_m is None else pose_m
-                    to_merge = _relative_se2(pose_m, self.odometry.pose(frame.t))
+                    c, s, tx, ty = _relative_motion(pose_m, self.odometry.pose(frame.t))
                 else:
-                    to_merge = np.eye(3)
+                    c, s, tx, ty = 1.0, 0.0, 0.0, 0.0
             except ValueError:
                 self.stats.frames_dropped["no_odometry"] += 1
                 continue
             self.stats.frames[geo.name] += 1
             seen.add(geo.name)
             used.append((frame, geo))
-            moves.append(to_merge)
+            moves.append(((c, -s, tx), (s, c, ty), (0.0, 0.0, 1.0)))
+            ox, oy, oz = geo.extrinsic[:3, 3]    # the radar position, moved like the points
+            origins.append((c * ox - s * oy + tx, s * ox + c * oy + ty, oz))
         for name in self.geometry:
             if name not in seen:
                 self.stats.silent_scans[name] += 1
@@ -141,33 +145,31 @@ class Merger:
             self.stats.empty_scans += 1
             return MergedScan.empty(t_merge)
         geos = [g for _, g in used]
-        moves = np.array(moves)
-        xyz, cols, of, counts = apply_frames(geos, [f.points for f, _ in used], moves)
+        xyz, cols, of, counts = apply_frames(geos, [f.points for f, _ in used], np.array(moves))
         self.stats.points_in += sum(len(f.points) for f, _ in used)
         self.stats.points_kept += len(xyz)
         for reason, n in counts.items():
             self.stats.points_dropped[reason] += n
-        origins = np.array([g.extrinsic[:3, 3] for g in geos])     # radar positions, moved like the points
-        origins[:, :2] = np.einsum("fij,fj->fi", moves[:, :2, :2], origins[:, :2]) + moves[:, :2, 2]
         index = np.array([g.index for g in geos], dtype=int)
-        scan = MergedScan(t_merge, xyz, origins[of], index[of], cols[:, 0].copy(), cols[:, 1].copy())
+        scan = MergedScan(t_merge, xyz, np.array(origins)[of], index[of], cols[:, 0].copy(), cols[:, 1].copy())
         self.stats.empty_scans += int(len(scan) == 0)
         return scan
 
 
-def _relative_se2(a, b) -> np.ndarray:
-    """3 x 3 transform from the frame of planar pose ``b`` to that of ``a`` (both (x, y, yaw) in one
-    frame): ``inv(se2(a)) @ se2(b)`` in closed form, with scalar math (it runs once per radar frame)."""
+def _relative_motion(a, b) -> tuple[float, float, float, float]:
+    """(cos, sin, tx, ty) of the planar transform from the frame of pose ``b`` to that of ``a``
+    (both (x, y, yaw) in one frame), i.e. of ``inv(se2(a)) @ se2(b)``, with scalar math (it runs
+    once per radar frame)."""
     ca, sa = math.cos(a[2]), math.sin(a[2])
     dx, dy = float(b[0] - a[0]), float(b[1] - a[1])
     dyaw = float(b[2] - a[2])
-    c, s = math.cos(dyaw), math.sin(dyaw)
-    return np.array([[c, -s, ca * dx + sa * dy], [s, c, -sa * dx + ca * dy], [0.0, 0.0, 1.0]])
+    return math.cos(dyaw), math.sin(dyaw), ca * dx + sa * dy, -sa * dx + ca * dy
 
 
-def express_in(scan: MergedScan, matrix: np.ndarray, t: float) -> MergedScan:
-    """``scan`` with points and origins moved by the planar transform ``matrix`` (3 x 3), stamped ``t``."""
-    return replace(scan, t=t, points=transform_xy(matrix, scan.points), origin=transform_xy(matrix, scan.origin))
+def _relative_se2(a, b) -> np.ndarray:
+    """3 x 3 transform from the frame of planar pose ``b`` to that of ``a``: ``inv(se2(a)) @ se2(b)``."""
+    c, s, tx, ty = _relative_motion(a, b)
+    return np.array([[c, -s, tx], [s, c, ty], [0.0, 0.0, 1.0]])
 
 
 class Accumulator:
@@ -183,6 +185,7 @@ class Accumulator:
         self.odometry = odometry
         self.dropped = 0
         self._scans: list[tuple[MergedScan, np.ndarray]] = []
+        warm_kernels()
 
     def add(self, scan: MergedScan) -> MergedScan | None:
         """Take one merged scan; returns a keyframe scan when one closes, else None."""
@@ -205,5 +208,8 @@ class Accumulator:
             return None
         scans, self._scans = self._scans, []
         last_scan, last = scans[-1]
-        parts = [express_in(s, _relative_se2(last, p), last_scan.t) for s, p in scans]
-        return MergedScan.concatenate(last_scan.t, parts)
+        joined = MergedScan.concatenate(last_scan.t, [s for s, _ in scans])
+        moves = np.array([_relative_se2(last, p) for _, p in scans])
+        sizes = np.array([len(s) for s, _ in scans], dtype=np.int64)
+        return replace(joined, points=transform_xy_blocks(moves, sizes, joined.points),
+                       origin=transform_xy_blocks(moves, sizes, joined.origin))

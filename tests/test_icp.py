@@ -188,17 +188,70 @@ def test_map_pose_places_the_scan_and_starts_the_next_step():
     assert not np.allclose(icp.pose, true2, atol=1e-9)     # no map_pose: the fused pose
 
 
-def test_unbalanced_kd_tree_gives_the_balanced_trees_result(monkeypatch):
-    """_measure builds its local-map KD-tree unbalanced (cheaper); the registration is bit for bit
-    what scipy's default (balanced, compact) tree gives."""
+def test_planar_grid_gives_the_kd_trees_registration(monkeypatch):
+    """_measure indexes the local map with a PlanarGrid (compiled, cheaper to build than a KD-tree);
+    the registration is bit for bit what scipy's cKDTree (the same queries) gives."""
     from scipy.spatial import cKDTree
 
     import mmwave_slam.frontend.icp as icp_mod
     true = np.array([0.20, 0.05, 0.05])
     fast = two_step(CORNER, true, true + [0.05, -0.04, 0.02], seed=4)
-    monkeypatch.setattr(icp_mod, "cKDTree", lambda data, **_: cKDTree(data))
+    monkeypatch.setattr(icp_mod, "PlanarGrid", lambda data, cell: cKDTree(data))
     ref = two_step(CORNER, true, true + [0.05, -0.04, 0.02], seed=4)
     assert fast.ok and fast.n_correspondences > 100
     for name in ("delta", "covariance", "fused", "fused_covariance"):
         np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
     assert fast.n_correspondences == ref.n_correspondences
+
+
+def test_point_to_line_system_matches_the_numpy_form():
+    """The compiled point-to-line normal equations (weighted and not) against J^T W J / J^T W r written
+    out with numpy; the covariance is their inverse with the variance floor and caps."""
+    from mmwave_slam.frontend.icp import _line_system, point_to_line_covariance
+
+    rng = np.random.default_rng(8)
+    world, part = rng.uniform(-3, 3, (50, 2)), rng.uniform(-3, 3, (50, 2))
+    ang = rng.uniform(0, np.pi, 50)
+    normals = np.column_stack([np.cos(ang), np.sin(ang)])
+    pose = np.array([0.4, -0.2, 0.3])
+    lever = world - pose[:2]
+    jac = np.column_stack([normals, -normals[:, 0] * lever[:, 1] + normals[:, 1] * lever[:, 0]])
+    resid = np.einsum("nd,nd->n", normals, world - part)
+    for scale in (0.0, 0.1):
+        w = np.ones(50) if scale == 0 else (scale ** 2 / (scale ** 2 + resid ** 2)) ** 2
+        h, g, rr = _line_system(world, part, normals, pose[0], pose[1], scale)
+        np.testing.assert_allclose(h, jac.T @ (w[:, None] * jac), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(g, jac.T @ (w * resid), rtol=1e-12, atol=1e-12)
+        assert rr == pytest.approx(resid @ resid, rel=1e-12)
+    cap = np.array([1.0, 1.0, 0.1])
+    sigma2 = max(0.15 ** 2, resid @ resid / 47)
+    expected = np.linalg.inv(jac.T @ jac / sigma2 + np.diag(1 / cap))
+    np.testing.assert_allclose(point_to_line_covariance(world, part, normals, pose, 0.15, cap), expected, rtol=1e-10)
+    empty = point_to_line_covariance(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), pose, 0.15, cap)
+    np.testing.assert_allclose(empty, np.diag(cap))
+
+
+def test_planar_points_drop_moving_non_finite_and_far():
+    from mmwave_slam.frontend.icp import _planar_points
+
+    pts = np.array([[1.0, 0.0, 0.3], [2.0, 2.0, 0.5], [np.nan, 0.0, 0.0], [0.0, 1.0, np.inf],
+                    [5.0, 4.0, 0.0], [0.5, 0.5, 0.1]])
+    moving = np.array([False, False, False, False, False, True])
+    np.testing.assert_array_equal(_planar_points(pts, moving, 6.0), [[1.0, 0.0, 0.0], [2.0, 2.0, 0.0]])
+    assert _planar_points(np.zeros((0, 3)), np.zeros(0, dtype=bool), 6.0).shape == (0, 3)
+
+
+def test_scalar_pose_algebra_matches_the_batched_forms():
+    """compose (scalar math) = compose_increments + wrap; relative_pose's single-pose path = its batch path."""
+    from mmwave_slam.frontend.geometry import compose_increments, relative_pose, wrap_angle
+    from mmwave_slam.frontend.icp import compose
+
+    rng = np.random.default_rng(3)
+    a, b = rng.uniform(-4, 4, (20, 3)), rng.uniform(-4, 4, (20, 3))
+    for p, d in zip(a, b):
+        ref = compose_increments(d[None], p)[-1]
+        ref[2] = wrap_angle(ref[2])
+        np.testing.assert_array_equal(compose(p, d), ref)
+    batch = relative_pose(a, b)
+    for k in range(20):
+        np.testing.assert_array_equal(relative_pose(a[k], b[k]), batch[k])

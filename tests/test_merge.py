@@ -197,3 +197,31 @@ def test_true_poses_oracle_and_icp_turns_modes():
     np.testing.assert_allclose(oracle.pose(1.234), ground_truth_at(run, np.array([1.234]))[0])
     with pytest.raises(ValueError, match="mode"):
         icp_turns(run, robot, load_frontend_config(), "sideways")
+
+
+def test_apply_frames_keeps_nan_snr_handles_empty_and_checks_lengths():
+    from mmwave_slam.frontend.geometry import apply_frames
+
+    geos = list(robot_geometry(ROBOT).values())
+    pts = np.array([[1.0, 0.0, 0.0, 0.2, np.nan], [1.0, 0.0, 0.0, np.nan, 3.0]])
+    xyz, cols, of, counts = apply_frames(geos[:1], [pts], np.eye(3)[None])
+    assert len(xyz) == 1 and np.isnan(cols[0, 1]) and cols[0, 0] == 0.2 and counts["non_finite"] == 1
+    xyz, cols, of, counts = apply_frames([], [], np.zeros((0, 3, 3)))
+    assert xyz.shape == (0, 3) and cols.shape == (0, 2) and of.shape == (0,) and sum(counts.values()) == 0
+    with pytest.raises(ValueError, match="one of each per frame"):
+        apply_frames(geos[:2], [pts], np.eye(3)[None])
+
+
+def test_transform_xy_blocks_equals_transform_xy_per_block():
+    from mmwave_slam.frontend.geometry import transform_xy, transform_xy_blocks
+
+    rng = np.random.default_rng(6)
+    mats = np.array([se2(rng.normal(0, 1, 3)) for _ in range(4)])
+    sizes = np.array([3, 0, 5, 2])
+    pts = rng.normal(size=(10, 3))
+    out = transform_xy_blocks(mats, sizes, pts)
+    ref = np.vstack([transform_xy(m, b) for m, b in zip(mats, np.split(pts, np.cumsum(sizes)[:-1]))])
+    np.testing.assert_allclose(out, ref, atol=1e-15)
+    np.testing.assert_array_equal(out[:, 2], pts[:, 2])
+    with pytest.raises(ValueError, match="blocks"):
+        transform_xy_blocks(mats, [3, 0, 5, 1], pts)
