@@ -175,45 +175,76 @@ def apply_frames(geometries: list[RadarGeometry], frames: list[np.ndarray], plan
     ``frames[i]`` (N_i x 5, radar frame of ``geometries[i]``); ``planar`` (F, 3, 3) a transform per
     frame applied to x, y in base_link after the extrinsic (the deskew to the merge time). Returns
     the kept points (M, 3) m, their (doppler, snr) columns (M, 2), the frame index of each kept
-    point (M,) and the drop counts summed over the frames (reasons :data:`DROP_REASONS`). One
-    compiled pass over all points (a merge period holds one frame per radar or more).
+    point (M,) and the drop counts summed over the frames (reasons :data:`DROP_REASONS`).
+    (:func:`transform_frames` with one geometry per frame.)
     """
-    move = np.ascontiguousarray(planar, dtype=np.float64).reshape(-1, 3, 3)
-    if not len(geometries) == len(frames) == len(move):
-        raise ValueError(f"apply_frames: {len(geometries)} geometries, {len(frames)} frames and {len(move)} "
-                         f"planar transforms; one of each per frame")
-    parts = [np.asarray(f, dtype=np.float64).reshape(-1, 5) for f in frames]
-    pts = np.concatenate(parts) if parts else np.zeros((0, 5))
-    sizes = np.array([len(f) for f in parts], dtype=np.int64)
-    ext = np.array([g.extrinsic for g in geometries], dtype=np.float64).reshape(-1, 4, 4)
+    extrinsics, gates = stack_geometries(geometries)
+    xyz, _, of, doppler, snr, counts = transform_frames(extrinsics, gates, np.arange(len(geometries)), frames,
+                                                        planar)
+    return xyz, np.column_stack([doppler, snr]), of, counts
+
+
+def stack_geometries(geometries: list[RadarGeometry]) -> tuple[np.ndarray, np.ndarray]:
+    """The tables :func:`transform_frames` takes: extrinsics (R, 4, 4) and gates (R, 4) = range
+    window (lo, hi) m and height band (lo, hi) m of each geometry, in list order."""
+    extrinsics = np.array([g.extrinsic for g in geometries], dtype=np.float64).reshape(-1, 4, 4)
     gates = np.array([(*g.range_window, *g.height_band) for g in geometries], dtype=np.float64).reshape(-1, 4)
-    xyz, cols, of, counts = _apply_frames(pts, sizes, ext, move, gates)
-    return xyz, cols, of, dict(zip(DROP_REASONS, (int(c) for c in counts)))
+    return extrinsics, gates
+
+
+def transform_frames(extrinsics: np.ndarray, gates: np.ndarray, radar: np.ndarray, frames: list[np.ndarray],
+                     planar: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    """Radar frames -> kept points in base_link, each frame then moved in the plane; one compiled
+    pass over all points (a merge period holds one frame per radar or more).
+
+    ``extrinsics``, ``gates``: the radars' tables (:func:`stack_geometries`); ``radar`` (F,) the
+    table row of each frame; ``frames[i]`` (N_i x 5, ``io.events.POINT_COLUMNS``, radar frame);
+    ``planar`` (F, 3, 3) the transform per frame applied to x, y after the extrinsic. Rows with a
+    non-finite x, y, z or Doppler, outside the range window (radar-frame horizontal range) or the
+    height band (base_link z) are dropped; a NaN SNR is kept ("unknown"). Returns the kept points
+    (M, 3) m, the position of their radar (M, 3) m moved like the points (the ray origin), their
+    radar row (M,), Doppler (M,) m/s, SNR (M,) dB and the drop counts (:data:`DROP_REASONS`).
+    """
+    radar = np.asarray(radar, dtype=np.int64)
+    move = np.ascontiguousarray(planar, dtype=np.float64).reshape(-1, 3, 3)
+    if not len(radar) == len(frames) == len(move):
+        raise ValueError(f"transform_frames: {len(radar)} radar rows, {len(frames)} frames and {len(move)} "
+                         f"planar transforms; one of each per frame")
+    if len(radar) and not (0 <= radar.min() and radar.max() < min(len(extrinsics), len(gates))):
+        raise ValueError(f"transform_frames: radar rows {radar.tolist()} outside the {len(extrinsics)}-row tables")
+    pts = (np.concatenate(frames, dtype=np.float64).reshape(-1, 5) if len(frames) else np.zeros((0, 5)))
+    sizes = np.array([len(f) for f in frames], dtype=np.int64)
+    xyz, origin, row, doppler, snr, counts = _transform_frames(
+        pts, sizes, radar, np.ascontiguousarray(extrinsics, dtype=np.float64), move,
+        np.ascontiguousarray(gates, dtype=np.float64))
+    return xyz, origin, row, doppler, snr, dict(zip(DROP_REASONS, (int(c) for c in counts)))
 
 
 @kernel
-def _apply_frames(pts, sizes, ext, move, gates):
-    """Kernel of :func:`apply_frames`: ``pts`` (P, 5) the frames one after the other (``sizes`` (F,)
-    rows each), ``ext`` (F, 4, 4), ``move`` (F, 3, 3), ``gates`` (F, 4) = range window (lo, hi) m on
-    the radar-frame horizontal range, height band (lo, hi) m on base_link z. Drop counts in the
-    order of :data:`DROP_REASONS`: non-finite x, y, z or Doppler; outside the range window; outside
-    the height band (NaN SNR is kept)."""
+def _transform_frames(pts, sizes, radar, ext, move, gates):
+    """Kernel of :func:`transform_frames`: ``pts`` (P, 5) the frames one after the other
+    (``sizes`` (F,) rows each); drop counts in the order of :data:`DROP_REASONS`."""
     n = pts.shape[0]
     xyz = np.empty((n, 3))
-    cols = np.empty((n, 2))
-    of = np.empty(n, dtype=np.int64)
+    origin = np.empty((n, 3))
+    row_of = np.empty(n, dtype=np.int64)
+    doppler = np.empty(n)
+    snr = np.empty(n)
     counts = np.zeros(3, dtype=np.int64)
     full = np.empty((3, 4))
     m, row = 0, 0
     for f in range(sizes.shape[0]):
-        # the planar move after the extrinsic as one 3 x 4 transform (z is the extrinsic's exactly)
+        e = radar[f]
+        # the planar move after the extrinsic as one 3 x 4 transform (z is the extrinsic's exactly);
+        # its last column is the radar position moved like the points
         for i in range(2):
             for j in range(4):
-                full[i, j] = move[f, i, 0] * ext[f, 0, j] + move[f, i, 1] * ext[f, 1, j]
+                full[i, j] = move[f, i, 0] * ext[e, 0, j] + move[f, i, 1] * ext[e, 1, j]
             full[i, 3] += move[f, i, 2]
         for j in range(4):
-            full[2, j] = ext[f, 2, j]
-        lo, hi, bottom, top = gates[f, 0], gates[f, 1], gates[f, 2], gates[f, 3]
+            full[2, j] = ext[e, 2, j]
+        lo, hi, bottom, top = gates[e, 0], gates[e, 1], gates[e, 2], gates[e, 3]
         for r in range(row, row + sizes[f]):
             x, y, z, dop = pts[r, X], pts[r, Y], pts[r, Z], pts[r, DOPPLER]
             if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z) and np.isfinite(dop)):
@@ -230,11 +261,12 @@ def _apply_frames(pts, sizes, ext, move, gates):
             xyz[m, 0] = full[0, 0] * x + full[0, 1] * y + full[0, 2] * z + full[0, 3]
             xyz[m, 1] = full[1, 0] * x + full[1, 1] * y + full[1, 2] * z + full[1, 3]
             xyz[m, 2] = zb
-            cols[m, 0], cols[m, 1] = dop, pts[r, SNR]
-            of[m] = f
+            origin[m, 0], origin[m, 1], origin[m, 2] = full[0, 3], full[1, 3], full[2, 3]
+            row_of[m] = e
+            doppler[m], snr[m] = dop, pts[r, SNR]
             m += 1
         row += sizes[f]
-    return xyz[:m].copy(), cols[:m].copy(), of[:m].copy(), counts
+    return xyz[:m].copy(), origin[:m].copy(), row_of[:m].copy(), doppler[:m].copy(), snr[:m].copy(), counts
 
 
 def robot_geometry(robot: Robot) -> dict[str, RadarGeometry]:
@@ -251,4 +283,5 @@ def warm_kernels() -> None:
     built, so no frame pays for it: the first kernel a process runs costs ~0.5 s CPU of numba
     start-up, each further one a few ms."""
     apply_frames([], [], np.zeros((0, 3, 3)))
+    transform_frames(np.zeros((0, 4, 4)), np.zeros((0, 4)), np.zeros(0, dtype=np.int64), [], np.zeros((0, 3, 3)))
     transform_xy_blocks(np.zeros((0, 3, 3)), np.zeros(0, dtype=np.int64), np.zeros((0, 3)))

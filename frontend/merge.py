@@ -17,8 +17,8 @@ import numpy as np
 
 from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import AccumulateConfig, MergeConfig
-from mmwave_slam.frontend.geometry import (DROP_REASONS, RadarGeometry, apply_frames, robot_geometry,
-                                           transform_xy_blocks, warm_kernels)
+from mmwave_slam.frontend.geometry import (DROP_REASONS, RadarGeometry, robot_geometry, stack_geometries,
+                                           transform_frames, transform_xy_blocks, warm_kernels)
 from mmwave_slam.frontend.scan import MergedScan
 from mmwave_slam.io.events import Event, RadarFrame, WheelSpeeds
 
@@ -62,6 +62,8 @@ class Merger:
         self.config = config
         self.odometry = odometry
         self.geometry: dict[str, RadarGeometry] = robot_geometry(robot)
+        # the radars' extrinsics and gates as tables, row = RadarGeometry.index
+        self._extrinsics, self._gates = stack_geometries(sorted(self.geometry.values(), key=lambda g: g.index))
         self.stats = MergeStats(frames={n: 0 for n in self.geometry}, silent_scans={n: 0 for n in self.geometry})
         self._start: float | None = None      # start of the open period
         self._pending: list[tuple[RadarFrame, RadarGeometry]] = []
@@ -91,7 +93,7 @@ class Merger:
         geo = self.geometry.get(frame.sensor)
         if geo is None:
             self.stats.frames_dropped["unknown_sensor"] += 1
-        elif not np.isfinite(frame.t) or frame.t < self._start:
+        elif not math.isfinite(frame.t) or frame.t < self._start:
             self.stats.frames_dropped["late"] += 1
         else:
             self._pending.append((frame, geo))
@@ -119,7 +121,7 @@ class Merger:
 
     def _close(self, t_merge: float) -> MergedScan:
         pending, self._pending = self._pending, []
-        used, seen, moves, origins = [], set(), [], []
+        used, seen, moves = [], set(), []
         pose_m = None
         for frame, geo in pending:
             try:
@@ -135,8 +137,6 @@ class Merger:
             seen.add(geo.name)
             used.append((frame, geo))
             moves.append(((c, -s, tx), (s, c, ty), (0.0, 0.0, 1.0)))
-            ox, oy, oz = geo.extrinsic[:3, 3]    # the radar position, moved like the points
-            origins.append((c * ox - s * oy + tx, s * ox + c * oy + ty, oz))
         for name in self.geometry:
             if name not in seen:
                 self.stats.silent_scans[name] += 1
@@ -144,16 +144,15 @@ class Merger:
         if not used:
             self.stats.empty_scans += 1
             return MergedScan.empty(t_merge)
-        geos = [g for _, g in used]
-        xyz, cols, of, counts = apply_frames(geos, [f.points for f, _ in used], np.array(moves))
-        self.stats.points_in += sum(len(f.points) for f, _ in used)
+        frames = [f.points for f, _ in used]
+        xyz, origin, radar, doppler, snr, counts = transform_frames(
+            self._extrinsics, self._gates, [g.index for _, g in used], frames, np.array(moves))
+        self.stats.points_in += sum(len(p) for p in frames)
         self.stats.points_kept += len(xyz)
         for reason, n in counts.items():
             self.stats.points_dropped[reason] += n
-        index = np.array([g.index for g in geos], dtype=int)
-        scan = MergedScan(t_merge, xyz, np.array(origins)[of], index[of], cols[:, 0].copy(), cols[:, 1].copy())
-        self.stats.empty_scans += int(len(scan) == 0)
-        return scan
+        self.stats.empty_scans += int(len(xyz) == 0)
+        return MergedScan(t_merge, xyz, origin, radar, doppler, snr)
 
 
 def _relative_motion(a, b) -> tuple[float, float, float, float]:
