@@ -23,7 +23,7 @@ from kiss_icp.voxelization import voxel_down_sample
 
 from mmwave_slam.frontend.config import IcpConfig
 from mmwave_slam.frontend.geometry import pose_to_matrix4, relative_pose, se2_pose, wrap_angle, wrap_angle_scalar
-from mmwave_slam.frontend.planar_grid import PlanarGrid
+from mmwave_slam.frontend.planar_grid import PlanarGrid, nearest_into
 from mmwave_slam.frontend.scan import MergedScan
 from mmwave_slam.jit import kernel
 
@@ -98,48 +98,52 @@ def line_normals(map_xy: np.ndarray, tree, query: np.ndarray, k: int, radius: fl
 
 @kernel
 def _fit_lines(map_xy, idx):
-    """Line fit to each row of neighbour indices ``idx`` (M, k) into ``map_xy`` (``len(map_xy)`` =
-    no neighbour): the eigenvector of the smaller eigenvalue of the 2 x 2 scatter, in closed form
-    (normals (M, 2); isotropic or empty: (1, 0)) and the linearity (M,) (0 with < 3 neighbours)."""
+    """:func:`_fit_line` of each row of neighbour indices ``idx`` (M, k): (normals (M, 2), linearity (M,))."""
     m, k = idx.shape
-    n_map = map_xy.shape[0]
     normals = np.empty((m, 2))
-    linearity = np.zeros(m)
+    linearity = np.empty(m)
     for q in range(m):
-        count, sx, sy = 0, 0.0, 0.0
-        for j in range(k):
-            i = idx[q, j]
-            if i < n_map:
-                count += 1
-                sx += map_xy[i, 0]
-                sy += map_xy[i, 1]
-        scale = 1.0 / max(count, 1)
-        mx, my = sx * scale, sy * scale
-        a, b, c = 0.0, 0.0, 0.0               # the 2 x 2 scatter [[a, b], [b, c]]
-        for j in range(k):
-            i = idx[q, j]
-            if i < n_map:
-                dx, dy = map_xy[i, 0] - mx, map_xy[i, 1] - my
-                a += dx * dx
-                b += dx * dy
-                c += dy * dy
-        a, b, c = a * scale, b * scale, c * scale
-        mid, half = 0.5 * (a + c), math.hypot(0.5 * (a - c), b)
-        low, high = mid - half, mid + half    # eigenvalues, closed form
-        # eigenvector of ``low``: (b, low - a) or (low - c, b), whichever is the longer (better conditioned)
-        v1x, v1y, v2x, v2y = b, low - a, low - c, b
-        if v1x * v1x + v1y * v1y >= v2x * v2x + v2y * v2y:
-            vx, vy = v1x, v1y
-        else:
-            vx, vy = v2x, v2y
-        norm = math.hypot(vx, vy)
-        if norm > 0.0:
-            normals[q, 0], normals[q, 1] = vx / norm, vy / norm
-        else:
-            normals[q, 0], normals[q, 1] = 1.0, 0.0     # isotropic: any
-        if count >= 3 and high > 0.0:
-            linearity[q] = 1.0 - low / high
+        normals[q, 0], normals[q, 1], linearity[q] = _fit_line(map_xy, idx[q], k)
     return normals, linearity
+
+
+@kernel
+def _fit_line(map_xy, idx, count):
+    """Line fit to the map points ``idx[:count]`` (entries >= ``len(map_xy)`` = no neighbour): the
+    eigenvector of the smaller eigenvalue of the 2 x 2 scatter, in closed form, as (n_x, n_y,
+    linearity 1 - l_min/l_max); isotropic or empty: normal (1, 0); linearity 0 with < 3 points."""
+    n_map = map_xy.shape[0]
+    n, sx, sy = 0, 0.0, 0.0
+    for j in range(count):
+        i = idx[j]
+        if i < n_map:
+            n += 1
+            sx += map_xy[i, 0]
+            sy += map_xy[i, 1]
+    scale = 1.0 / max(n, 1)
+    mx, my = sx * scale, sy * scale
+    a, b, c = 0.0, 0.0, 0.0                   # the 2 x 2 scatter [[a, b], [b, c]]
+    for j in range(count):
+        i = idx[j]
+        if i < n_map:
+            dx, dy = map_xy[i, 0] - mx, map_xy[i, 1] - my
+            a += dx * dx
+            b += dx * dy
+            c += dy * dy
+    a, b, c = a * scale, b * scale, c * scale
+    mid, half = 0.5 * (a + c), math.hypot(0.5 * (a - c), b)
+    low, high = mid - half, mid + half        # eigenvalues, closed form
+    # eigenvector of ``low``: (b, low - a) or (low - c, b), whichever is the longer (better conditioned)
+    v1x, v1y, v2x, v2y = b, low - a, low - c, b
+    if v1x * v1x + v1y * v1y >= v2x * v2x + v2y * v2y:
+        vx, vy = v1x, v1y
+    else:
+        vx, vy = v2x, v2y
+    norm = math.hypot(vx, vy)
+    linearity = 1.0 - low / high if n >= 3 and high > 0.0 else 0.0
+    if norm > 0.0:
+        return vx / norm, vy / norm, linearity
+    return 1.0, 0.0, linearity                # isotropic: any
 
 
 def point_to_line_covariance(source_world: np.ndarray, map_points: np.ndarray, normals: np.ndarray,
@@ -279,7 +283,7 @@ class IcpOdometry:
         source = np.ascontiguousarray(source[:, :2])
         pose = np.array(aligned, dtype=np.float64)
         for _ in range(cfg.refine_iterations):
-            world, idx, use = self._correspond(source, pose, grid, lines)
+            world, idx, use = lines.partners(source, pose, cfg.max_correspondence)
             part = idx[use]
             if len(part) < 3:
                 break
@@ -291,7 +295,7 @@ class IcpOdometry:
             pose[2] = wrap_angle(pose[2])
             if np.linalg.norm(step) < cfg.convergence:
                 break
-        world, idx, use = self._correspond(source, pose, grid, lines)
+        world, idx, use = lines.partners(source, pose, cfg.max_correspondence)
         n_corr = int(np.count_nonzero(idx < len(map_xy)))
         delta = relative_pose(self.pose, pose)
         part = idx[use]
@@ -304,40 +308,64 @@ class IcpOdometry:
         rot[:2, :2] = [[cp, sp], [-sp, cp]]
         return delta, rot @ cov_map @ rot.T, n_corr, n_corr / len(source)
 
-    def _correspond(self, source: np.ndarray, pose: np.ndarray, grid: PlanarGrid, lines: "_MapLines"
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Scan points ``source`` (N,2) in the map frame, index of each one's nearest map point
-        (len(map) = none within the gate) and the mask of those whose partner lies on a line."""
-        c, s = np.cos(pose[2]), np.sin(pose[2])
-        world = source @ np.array([[c, s], [-s, c]]) + pose[:2]
-        _, idx = grid.query(world, distance_upper_bound=self.config.max_correspondence)
-        found = idx < len(lines.map_xy)
-        use = np.zeros(len(idx), dtype=bool)
-        use[found] = lines.on_line(idx[found])
-        return world, idx, use
-
-
 class _MapLines:
-    """Line normals of local-map points, fitted only for the points that become ICP partners
-    (a few hundred of the map's thousands) and cached; each fit is the one :func:`line_normals`
-    gives for that point over the whole map (``tree`` indexes ``map_xy``, as there)."""
+    """Line normals of local-map points (``map_xy`` (N,2) m, indexed by ``grid``), fitted only for the
+    points that become ICP partners (a few hundred of the map's thousands) and cached; each fit is
+    the one :func:`line_normals` gives for that point over the whole map."""
 
-    def __init__(self, map_xy: np.ndarray, tree, k: int, radius: float, min_linearity: float):
-        self.map_xy, self.tree, self.k, self.radius, self.min_linearity = map_xy, tree, k, radius, min_linearity
+    def __init__(self, map_xy: np.ndarray, grid: PlanarGrid, k: int, radius: float, min_linearity: float):
+        self.map_xy, self.grid, self.k, self.radius, self.min_linearity = map_xy, grid, k, radius, min_linearity
         self.normals = np.full((len(map_xy), 2), np.nan)
         self.linearity = np.zeros(len(map_xy))
         self.done = np.zeros(len(map_xy), dtype=bool)
         self.fitted = 0     # normals fitted so far (work counter, for tests)
 
-    def on_line(self, idx: np.ndarray) -> np.ndarray:
-        """Whether map points ``idx`` lie on a line (linearity >= min_linearity); fits missing normals."""
-        todo = np.unique(idx[~self.done[idx]])
-        if len(todo):
-            self.normals[todo], self.linearity[todo] = line_normals(self.map_xy, self.tree, self.map_xy[todo],
-                                                                    self.k, self.radius)
-            self.done[todo] = True
-            self.fitted += len(todo)
-        return self.linearity[idx] >= self.min_linearity
+    def partners(self, source: np.ndarray, pose: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Scan points ``source`` (N,2) moved to ``pose`` (x, y, yaw; map frame), the index of each
+        one's nearest map point strictly within ``gate`` m (len(map) = none) and the mask of those
+        whose partner lies on a line (linearity >= min_linearity); fits the partners' missing lines."""
+        g = self.grid
+        world, idx, use, fitted = _partners(
+            g.origin, g.cell, g.shape, g.start, g.order, g.sorted_xy, self.map_xy, source,
+            math.cos(pose[2]), math.sin(pose[2]), float(pose[0]), float(pose[1]), float(gate), int(self.k),
+            float(self.radius), float(self.min_linearity), self.normals, self.linearity, self.done)
+        self.fitted += fitted
+        return world, idx, use
+
+
+@kernel
+def _partners(origin, cell, shape, start, order, sorted_xy, map_xy, source, c, s, tx, ty, gate, k, radius,
+              min_linearity, normals, linearity, done):
+    """Scan points ``source`` (N,2) moved by (cos c, sin s, tx, ty) into the map frame -> (world (N,2),
+    nearest map point strictly within ``gate`` (N,) (``len(map_xy)`` = none), whether that partner
+    lies on a line (N,), fits made). The grid arrays are a :class:`PlanarGrid`'s over ``map_xy``. A
+    partner's line (its ``k`` nearest within ``radius``, :func:`_fit_line`) is fitted on first use
+    into ``normals``, ``linearity`` and ``done`` (in place, the :class:`_MapLines` cache)."""
+    n_map = map_xy.shape[0]
+    m = source.shape[0]
+    world = np.empty((m, 2))
+    idx = np.full(m, n_map, dtype=np.int64)
+    use = np.zeros(m, dtype=np.bool_)
+    k = max(min(k, n_map), 1)
+    near_d, near_i = np.empty(1), np.empty(1, dtype=np.int64)
+    best_d, best_i = np.empty(k), np.empty(k, dtype=np.int64)
+    fitted = 0
+    for p in range(m):
+        x, y = source[p, 0], source[p, 1]
+        wx, wy = x * c + y * -s + tx, x * s + y * c + ty
+        world[p, 0], world[p, 1] = wx, wy
+        if nearest_into(origin, cell, shape, start, order, sorted_xy, wx, wy, 1, gate, near_d, near_i) == 0:
+            continue
+        j = near_i[0]
+        idx[p] = j
+        if not done[j]:
+            count = nearest_into(origin, cell, shape, start, order, sorted_xy, map_xy[j, 0], map_xy[j, 1], k,
+                                 radius, best_d, best_i)
+            normals[j, 0], normals[j, 1], linearity[j] = _fit_line(map_xy, best_i, count)
+            done[j] = True
+            fitted += 1
+        use[p] = linearity[j] >= min_linearity
+    return world, idx, use, fitted
 
 
 @functools.cache
@@ -350,4 +378,5 @@ def warm_kernels() -> None:
     grid.query(xy, distance_upper_bound=1.0)
     normals, _ = line_normals(xy, grid, xy, 2, 2.0)
     point_to_line_covariance(xy, xy, normals, np.zeros(3), 0.1, (1.0, 1.0, 1.0))
+    _MapLines(xy, grid, 2, 2.0, 0.5).partners(xy, np.zeros(3), 1.0)
     _planar_points(np.zeros((1, 3)), np.zeros(1, dtype=bool), 1.0)

@@ -104,56 +104,66 @@ def _build(xy, cell, max_cells):
 @kernel
 def _knn(origin, cell, shape, start, order, sorted_xy, x, k, bound, n):
     """k nearest within ``bound`` (strict) of each row of ``x``: (dist (M, k), idx (M, k)); missing =
-    (inf, n). Cells are visited in rings around the query's cell, out to the bound plus one cell
-    (rounding-safe), stopping once the bound or the k-th distance is below the distance of any cell
-    not yet visited."""
+    (inf, n). One :func:`nearest_into` per row."""
     m = x.shape[0]
     dist = np.full((m, k), np.inf)
     idx = np.full((m, k), n, dtype=np.int64)
-    nx, ny = shape[0], shape[1]
-    bound2 = bound * bound
-    rings = int(math.ceil(bound / cell)) + 1
-    slack = 1e-7 * cell               # margin lost to rounding of cell assignment (<< any cell)
     best_d = np.empty(k)
     best_i = np.empty(k, dtype=np.int64)
     for q in range(m):
-        qx, qy = x[q, 0], x[q, 1]
-        if not (np.isfinite(qx) and np.isfinite(qy)):
-            continue
-        fx, fy = (qx - origin[0]) / cell, (qy - origin[1]) / cell
-        if fx < -rings or fy < -rings or fx >= nx + rings or fy >= ny + rings:
-            continue                  # no cell within reach
-        cx, cy = int(math.floor(fx)), int(math.floor(fy))
-        found = 0
-        for ring in range(rings + 1):
-            for ix in range(max(cx - ring, 0), min(cx + ring, nx - 1) + 1):
-                edge = ix == cx - ring or ix == cx + ring
-                step = 1 if edge else 2 * ring
-                iy = cy - ring
-                while iy <= cy + ring:
-                    if 0 <= iy < ny:
-                        c = ix * ny + iy
-                        for j in range(start[c], start[c + 1]):
-                            dx, dy = qx - sorted_xy[j, 0], qy - sorted_xy[j, 1]
-                            d2 = dx * dx + dy * dy
-                            if not d2 < bound2:
-                                continue
-                            i = order[j]
-                            if found == k and (d2 > best_d[k - 1] or (d2 == best_d[k - 1] and i > best_i[k - 1])):
-                                continue
-                            pos = found if found < k else k - 1       # insertion sort by (distance, index)
-                            while pos > 0 and (best_d[pos - 1] > d2 or (best_d[pos - 1] == d2 and best_i[pos - 1] > i)):
-                                best_d[pos], best_i[pos] = best_d[pos - 1], best_i[pos - 1]
-                                pos -= 1
-                            best_d[pos], best_i[pos] = d2, i
-                            found = min(found + 1, k)
-                    iy += max(step, 1)
-            # distance from the query to the nearest cell not yet visited: stop once the bound or the
-            # k-th distance is below it
-            margin = min(fx - (cx - ring), cx + ring + 1 - fx, fy - (cy - ring), cy + ring + 1 - fy) * cell - slack
-            if margin >= bound or (found == k and margin > 0.0 and best_d[k - 1] < margin * margin):
-                break
+        found = nearest_into(origin, cell, shape, start, order, sorted_xy, x[q, 0], x[q, 1], k, bound,
+                             best_d, best_i)
         for j in range(found):
             dist[q, j] = math.sqrt(best_d[j])
             idx[q, j] = best_i[j]
     return dist, idx
+
+
+@kernel
+def nearest_into(origin, cell, shape, start, order, sorted_xy, qx, qy, k, bound, best_d, best_i):
+    """The k nearest indexed points strictly within ``bound`` (m) of (qx, qy), for other kernels:
+    fills ``best_d[:found]`` (squared distances, ascending; ties by index) and ``best_i[:found]``
+    (row indices) and returns ``found`` (<= k). The grid arrays are a :class:`PlanarGrid`'s
+    (``origin, cell, shape, start, order, sorted_xy``). Cells are visited in rings around the
+    query's cell, out to the bound plus one cell (rounding-safe), stopping once the bound or the
+    k-th distance is below the distance of any cell not yet visited."""
+    if not (np.isfinite(qx) and np.isfinite(qy)):
+        return 0
+    nx, ny = shape[0], shape[1]
+    rings = int(math.ceil(bound / cell)) + 1
+    fx, fy = (qx - origin[0]) / cell, (qy - origin[1]) / cell
+    if fx < -rings or fy < -rings or fx >= nx + rings or fy >= ny + rings:
+        return 0                      # no cell within reach
+    bound2 = bound * bound
+    slack = 1e-7 * cell               # margin lost to rounding of cell assignment (<< any cell)
+    cx, cy = int(math.floor(fx)), int(math.floor(fy))
+    found = 0
+    for ring in range(rings + 1):
+        for ix in range(max(cx - ring, 0), min(cx + ring, nx - 1) + 1):
+            edge = ix == cx - ring or ix == cx + ring
+            step = 1 if edge else 2 * ring
+            iy = cy - ring
+            while iy <= cy + ring:
+                if 0 <= iy < ny:
+                    c = ix * ny + iy
+                    for j in range(start[c], start[c + 1]):
+                        dx, dy = qx - sorted_xy[j, 0], qy - sorted_xy[j, 1]
+                        d2 = dx * dx + dy * dy
+                        if not d2 < bound2:
+                            continue
+                        i = order[j]
+                        if found == k and (d2 > best_d[k - 1] or (d2 == best_d[k - 1] and i > best_i[k - 1])):
+                            continue
+                        pos = found if found < k else k - 1       # insertion sort by (distance, index)
+                        while pos > 0 and (best_d[pos - 1] > d2 or (best_d[pos - 1] == d2 and best_i[pos - 1] > i)):
+                            best_d[pos], best_i[pos] = best_d[pos - 1], best_i[pos - 1]
+                            pos -= 1
+                        best_d[pos], best_i[pos] = d2, i
+                        found = min(found + 1, k)
+                iy += max(step, 1)
+        # distance from the query to the nearest cell not yet visited: stop once the bound or the
+        # k-th distance is below it
+        margin = min(fx - (cx - ring), cx + ring + 1 - fx, fy - (cy - ring), cy + ring + 1 - fy) * cell - slack
+        if margin >= bound or (found == k and margin > 0.0 and best_d[k - 1] < margin * margin):
+            break
+    return found

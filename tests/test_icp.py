@@ -188,20 +188,36 @@ def test_map_pose_places_the_scan_and_starts_the_next_step():
     assert not np.allclose(icp.pose, true2, atol=1e-9)     # no map_pose: the fused pose
 
 
-def test_planar_grid_gives_the_kd_trees_registration(monkeypatch):
-    """_measure indexes the local map with a PlanarGrid (compiled, cheaper to build than a KD-tree);
-    the registration is bit for bit what scipy's cKDTree (the same queries) gives."""
+def test_map_partners_equal_the_kd_tree_reference():
+    """_MapLines.partners (one compiled pass: transform, nearest partner in the PlanarGrid, line fit at
+    first use) gives bit for bit what scipy's cKDTree and line_normals give: same partners, same
+    on-line mask, same normals; each partner is fitted once."""
     from scipy.spatial import cKDTree
 
-    import mmwave_slam.frontend.icp as icp_mod
-    true = np.array([0.20, 0.05, 0.05])
-    fast = two_step(CORNER, true, true + [0.05, -0.04, 0.02], seed=4)
-    monkeypatch.setattr(icp_mod, "PlanarGrid", lambda data, cell: cKDTree(data))
-    ref = two_step(CORNER, true, true + [0.05, -0.04, 0.02], seed=4)
-    assert fast.ok and fast.n_correspondences > 100
-    for name in ("delta", "covariance", "fused", "fused_covariance"):
-        np.testing.assert_array_equal(getattr(fast, name), getattr(ref, name), err_msg=name)
-    assert fast.n_correspondences == ref.n_correspondences
+    from mmwave_slam.frontend.icp import _MapLines, line_normals
+    from mmwave_slam.frontend.planar_grid import PlanarGrid
+
+    rng = np.random.default_rng(9)
+    map_xy = wall_points(CORNER, 0.01, 0.01, rng)
+    map_xy = np.vstack([map_xy, rng.uniform(-5, 5, (200, 2))])             # clutter off the walls
+    source = wall_points(CORNER, 0.05, 0.02, rng)[::3] + [0.03, -0.02]
+    pose = np.array([0.05, -0.03, 0.02])
+    lines = _MapLines(map_xy, PlanarGrid(map_xy, CFG.voxel_size), 15, 0.3, 0.7)
+    world, idx, use = lines.partners(source, pose, 0.5)
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    np.testing.assert_allclose(world, source @ np.array([[c, s], [-s, c]]) + pose[:2], rtol=0, atol=1e-15)
+    tree = cKDTree(map_xy)
+    _, ref_idx = tree.query(world, distance_upper_bound=0.5)
+    np.testing.assert_array_equal(idx, ref_idx)
+    found = idx < len(map_xy)
+    assert found.sum() > 0.9 * len(source)
+    normals, lin = line_normals(map_xy, tree, map_xy[idx[found]], 15, 0.3)
+    np.testing.assert_array_equal(use[found], lin >= 0.7)
+    assert not use[~found].any()
+    np.testing.assert_array_equal(lines.normals[idx[found]], normals)
+    assert lines.fitted == len(np.unique(idx[found]))
+    lines.partners(source, pose, 0.5)                                      # cached: no new fits
+    assert lines.fitted == len(np.unique(idx[found]))
 
 
 def test_point_to_line_system_matches_the_numpy_form():

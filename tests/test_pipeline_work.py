@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 
 from mmwave_slam.frontend.doppler import _minimal_solves
 from mmwave_slam.frontend.icp import _MapLines, line_normals
+from mmwave_slam.frontend.planar_grid import PlanarGrid
 from mmwave_slam.frontend.scan import MergedScan
 from mmwave_slam.mapping.config import load_mapping_config
 from mmwave_slam.mapping.slam_map import SlamMap
@@ -58,15 +59,14 @@ def test_map_lines_fit_only_partners_and_match_the_full_fit():
     x = rng.uniform(-3, 3, 400)
     map_xy = np.vstack([np.column_stack([x[:200], np.full(200, 1.0)]), np.column_stack([np.full(200, 2.0), x[200:]])])
     map_xy += rng.normal(0, 0.01, map_xy.shape)
-    tree = cKDTree(map_xy)
-    full_n, full_lin = line_normals(map_xy, tree, map_xy, 15, 0.3)
-    lines = _MapLines(map_xy, tree, 15, 0.3, 0.8)
-    idx = rng.integers(0, len(map_xy), 50)
-    use = lines.on_line(idx)
+    full_n, full_lin = line_normals(map_xy, cKDTree(map_xy), map_xy, 15, 0.3)
+    lines = _MapLines(map_xy, PlanarGrid(map_xy, 0.1), 15, 0.3, 0.8)
+    source = map_xy[rng.integers(0, len(map_xy), 50)] + rng.normal(0, 0.005, (50, 2))
+    _, idx, use = lines.partners(source, np.zeros(3), 0.5)
     assert lines.fitted == len(np.unique(idx)) < len(map_xy)
     np.testing.assert_array_equal(use, full_lin[idx] >= 0.8)
     np.testing.assert_array_equal(lines.normals[idx], full_n[idx])
-    lines.on_line(idx)                                  # cached: no new fits
+    lines.partners(source, np.zeros(3), 0.5)            # cached: no new fits
     assert lines.fitted == len(np.unique(idx))
 
 
