@@ -206,13 +206,13 @@ def transform_frames(extrinsics: np.ndarray, gates: np.ndarray, radar: np.ndarra
     (M, 3) m, the position of their radar (M, 3) m moved like the points (the ray origin), their
     radar row (M,), Doppler (M,) m/s, SNR (M,) dB and the drop counts (:data:`DROP_REASONS`).
     """
-    radar = np.asarray(radar, dtype=np.int64)
     move = np.ascontiguousarray(planar, dtype=np.float64).reshape(-1, 3, 3)
     if not len(radar) == len(frames) == len(move):
         raise ValueError(f"transform_frames: {len(radar)} radar rows, {len(frames)} frames and {len(move)} "
                          f"planar transforms; one of each per frame")
-    if len(radar) and not (0 <= radar.min() and radar.max() < min(len(extrinsics), len(gates))):
-        raise ValueError(f"transform_frames: radar rows {radar.tolist()} outside the {len(extrinsics)}-row tables")
+    if len(radar) and not (0 <= min(radar) and max(radar) < min(len(extrinsics), len(gates))):
+        raise ValueError(f"transform_frames: radar rows {list(radar)} outside the {len(extrinsics)}-row tables")
+    radar = np.asarray(radar, dtype=np.int64)
     pts = (np.concatenate(frames, dtype=np.float64).reshape(-1, 5) if len(frames) else np.zeros((0, 5)))
     sizes = np.array([len(f) for f in frames], dtype=np.int64)
     xyz, origin, row, doppler, snr, counts = _transform_frames(

@@ -8,6 +8,10 @@ the convention of ``WheelOdometry.increment_with_covariance``) with a 3 x 3 cova
 point-to-line Hessian of the final correspondences: along a featureless corridor it is large
 along the corridor axis. Bad registrations are flagged with a reason so the backend can fall
 back to wheel odometry.
+
+The per-keyframe work around kiss-icp's C++ alignment (flattening the scan, indexing the local map,
+finding partners, fitting their lines, the point-to-line normal equations) runs as compiled kernels
+(:mod:`mmwave_slam.jit`) on a :class:`~mmwave_slam.frontend.planar_grid.PlanarGrid` of the local map.
 """
 
 from __future__ import annotations

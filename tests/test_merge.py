@@ -225,3 +225,29 @@ def test_transform_xy_blocks_equals_transform_xy_per_block():
     np.testing.assert_array_equal(out[:, 2], pts[:, 2])
     with pytest.raises(ValueError, match="blocks"):
         transform_xy_blocks(mats, [3, 0, 5, 1], pts)
+
+
+def test_transform_frames_gives_ray_origins_and_radar_rows():
+    """transform_frames on per-radar tables: each kept point carries its radar's row and the radar
+    position moved like the points; rows outside the tables are refused."""
+    from mmwave_slam.frontend.geometry import apply_frames, stack_geometries, transform_frames
+
+    geos = sorted(robot_geometry(ROBOT).values(), key=lambda g: g.index)
+    ext, gates = stack_geometries(geos)
+    rng = np.random.default_rng(1)
+    frames = [np.column_stack([rng.uniform(0.3, 1.2, (n, 2)), rng.uniform(-0.1, 0.1, n), rng.normal(size=n),
+                               rng.uniform(5, 30, n)]) for n in (30, 20)]
+    moves = np.array([se2(rng.normal(0, 0.1, 3)) for _ in frames])
+    radar = [2, 0]
+    xyz, origin, rows, dop, snr, counts = transform_frames(ext, gates, radar, frames, moves)
+    ref_xyz, ref_cols, of, ref_counts = apply_frames([geos[2], geos[0]], frames, moves)
+    np.testing.assert_array_equal(xyz, ref_xyz)
+    np.testing.assert_array_equal(np.column_stack([dop, snr]), ref_cols)
+    np.testing.assert_array_equal(rows, np.array(radar)[of])
+    assert counts == ref_counts and len(xyz) > 10
+    for f, r in enumerate(radar):
+        moved = moves[f] @ np.r_[geos[r].origin[:2], 1.0]
+        np.testing.assert_allclose(origin[of == f], np.tile([*moved[:2], geos[r].origin[2]], ((of == f).sum(), 1)),
+                                   atol=1e-15)
+    with pytest.raises(ValueError, match="outside"):
+        transform_frames(ext, gates, [3, 0], frames, moves)
