@@ -58,8 +58,8 @@ class FrontendChain:
         self.calibration = WheelCalibration(kinematics.calibration)
         self.lasers = {s.name: (s.mount.matrix(), s.range_window) for s in robot.lasers}
         self.resolutions = radar_resolutions(robot, config.doppler) if robot.radars else np.zeros(0)
-        self.levers = np.array([robot.extrinsic(r.name)[:3, 3] for r in robot.radars]).reshape(-1, 3)
         self.ego_motion = ScanEgoMotion(robot, config.doppler, self.resolutions) if robot.radars else None
+        self.levers = self.ego_motion.levers if self.ego_motion is not None else np.zeros((0, 3))   # (R, 3) m
         sigma = kinematics.calibration.doppler_elevation_sigma
         self.doppler_speed = DopplerSpeed(robot, sigma) if robot.radars and sigma > 0 else None
         self.candidates: list[Candidate] = []

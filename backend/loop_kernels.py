@@ -1,13 +1,12 @@
-"""Compiled kernels of loop verification: nearest neighbours on a uniform grid, point-to-line
-Gauss-Newton from several starts, the fitness / RMSE / score of a registration, and the voxel
-thinning of the clouds it registers.
+"""Compiled kernels of loop verification: point-to-line Gauss-Newton from several starts, the
+fitness / RMSE / score of a registration, and the voxel thinning of the clouds it registers.
 
 A loop submap holds a few hundred points and a query cloud ~150; the registration asks for the
-nearest submap point of every query point tens of times per start. :class:`PointGrid` answers that
-with a uniform grid whose cells list every point within the correspondence gate of them, so a query
-looks at one cell's list (the same answer as a KD-tree: the closest point at a distance below the
-gate, the lowest index of equally close ones; checked against ``scipy.spatial.cKDTree`` in the
-tests). The loops over starts, iterations and points run as :func:`mmwave_slam.jit.kernel` functions.
+nearest submap point of every query point tens of times per start. The submap is indexed by a
+:class:`~mmwave_slam.frontend.planar_grid.PlanarGrid` (the ICP local map's index) and the kernels ask
+it with :func:`~mmwave_slam.frontend.planar_grid.nearest_one` (the same answer as a KD-tree: the
+closest point at a distance below the gate, the lowest index of equally close ones). The loops over
+starts, iterations and points run as :func:`mmwave_slam.jit.kernel` functions.
 
 All points are planar (x m, y m); poses are (x m, y m, yaw rad) of the query cloud in the submap's
 frame. A query point that is not finite has no neighbour; a submap point that is not finite is nobody's.
@@ -20,142 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mmwave_slam.frontend.planar_grid import PlanarGrid, nearest_one
 from mmwave_slam.jit import kernel
-
-#: A grid has at most this many cells per point (+ 4096): a wide sparse cloud gets larger cells.
-_CELLS_PER_POINT = 16
-
-
-@dataclass
-class PointGrid:
-    """Points ``xy`` (M, 2) on a grid of ``cell`` m squares from ``origin`` (2,), ``shape`` (nx, ny),
-    that covers them and ``gate`` m around. Cell c = i * ny + j lists every point within ``gate`` of
-    its square (entries ``start[c]:start[c + 1]`` of ``members``, ascending), so the nearest point within
-    ``gate`` of any spot in the cell is among them."""
-
-    xy: np.ndarray
-    gate: float
-    origin: np.ndarray
-    cell: float
-    shape: tuple[int, int]
-    start: np.ndarray
-    members: np.ndarray
-
-    @classmethod
-    def build(cls, xy: np.ndarray, gate: float) -> "PointGrid":
-        """Grid of ``xy`` (M, 2) for queries up to ``gate`` m (> 0): cells of ``gate`` (larger when the
-        points are spread so wide that more than 16 cells per point + 4096 would be needed). Each point
-        is listed in the ~12 cells it is within ``gate`` of (45-90 bytes per point on the loop submaps)."""
-        if not gate > 0:
-            raise ValueError(f"grid gate must be > 0 m, got {gate}")
-        xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
-        origin, shape = np.zeros(2), np.ones(2, dtype=np.int64)
-        cell = _cell_size(xy, float(gate), origin, shape)
-        start = np.zeros(shape[0] * shape[1] + 1, dtype=np.int64)
-        members = _cell_members(xy, origin, cell, shape[0], shape[1], float(gate) * (1.0 + 1e-6), start)
-        return cls(xy, float(gate), origin, cell, (int(shape[0]), int(shape[1])), start, members)
-
-    def query(self, points: np.ndarray, gate: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest grid point of each of ``points`` (N, 2) closer than ``gate`` m (default and at most
-        the grid's): distance (N,; inf when none) and index (N,; ``len(self.xy)`` when none), as
-        ``cKDTree.query(distance_upper_bound=gate)``."""
-        gate = self.gate if gate is None else self._check(gate)
-        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
-        dist, idx = np.empty(len(points)), np.empty(len(points), dtype=np.int64)
-        _nearest_all(points, *self.args(gate), gate, len(self.xy), dist, idx)
-        return dist, idx
-
-    def args(self, gate: float):
-        """The grid's arrays as the kernels take them, for queries within ``gate`` m (at most the grid's)."""
-        self._check(gate)
-        return self.origin, self.cell, self.shape[0], self.shape[1], self.start, self.members, self.xy
-
-    def _check(self, gate: float) -> float:
-        if not 0 < gate <= self.gate:
-            raise ValueError(f"query gate {gate} m outside (0, {self.gate}] of this grid")
-        return float(gate)
-
-
-@kernel
-def _cell_size(xy, gate, origin, shape):
-    """Cell size (m) of a grid of the finite rows of ``xy`` and ``gate`` m around them: ``gate``, x 1.5
-    until at most 16 cells per point + 4096 are needed; writes its ``origin`` (2,) and ``shape`` (nx, ny)."""
-    reach = gate * (1.0 + 1e-6)            # a hair more than the gate: rounding never loses a partner
-    lo, hi, count = np.full(2, np.inf), np.full(2, -np.inf), 0
-    for q in range(len(xy)):
-        if math.isfinite(xy[q, 0]) and math.isfinite(xy[q, 1]):
-            count += 1
-            for d in range(2):
-                lo[d], hi[d] = min(lo[d], xy[q, d]), max(hi[d], xy[q, d])
-    if count == 0:
-        lo[:], hi[:] = 0.0, 0.0
-    cell, limit = gate, _CELLS_PER_POINT * count + 4096
-    while (math.floor((hi[0] - lo[0] + 2 * reach) / cell) + 1) * (math.floor((hi[1] - lo[1] + 2 * reach) / cell) + 1) > limit:
-        cell *= 1.5
-    for d in range(2):
-        origin[d] = lo[d] - reach
-        shape[d] = int(math.floor((hi[d] - lo[d] + 2 * reach) / cell)) + 1
-    return cell
-
-
-@kernel
-def _cell_members(xy, origin, cell, nx, ny, reach, start):
-    """The finite points of ``xy`` within ``reach`` m of each cell's square, cell after cell, each cell's
-    ascending (returned); ``start`` (nx * ny + 1, zeros) is set to where each cell's begin."""
-    members, used = np.empty(0, dtype=np.int32), np.empty(0, dtype=np.int64)
-    for fill in range(2):                  # count, then write
-        if fill:
-            for c in range(nx * ny):
-                start[c + 1] += start[c]
-            members = np.empty(start[-1], dtype=np.int32)
-            used = start[:-1].copy()
-        for q in range(len(xy)):
-            px, py = xy[q, 0], xy[q, 1]
-            if not (math.isfinite(px) and math.isfinite(py)):
-                continue
-            i0, i1 = int(math.floor((px - reach - origin[0]) / cell)), int(math.floor((px + reach - origin[0]) / cell))
-            j0, j1 = int(math.floor((py - reach - origin[1]) / cell)), int(math.floor((py + reach - origin[1]) / cell))
-            for i in range(max(i0, 0), min(i1, nx - 1) + 1):
-                dx = max(origin[0] + i * cell - px, 0.0, px - origin[0] - (i + 1) * cell)
-                for j in range(max(j0, 0), min(j1, ny - 1) + 1):
-                    dy = max(origin[1] + j * cell - py, 0.0, py - origin[1] - (j + 1) * cell)
-                    if dx * dx + dy * dy > reach * reach:
-                        continue
-                    c = i * ny + j
-                    if fill:
-                        members[used[c]] = q
-                        used[c] += 1
-                    else:
-                        start[c + 1] += 1
-    return members
-
-
-@kernel
-def _nearest(px, py, origin, cell, nx, ny, start, members, xy, gate):
-    """Index of the grid point nearest to (px, py) at a distance below ``gate`` (-1: none; the lowest
-    index of equally near ones) and its squared distance."""
-    best, best_d2 = -1, gate * gate
-    fx, fy = (px - origin[0]) / cell, (py - origin[1]) / cell
-    if not (0.0 <= fx < nx and 0.0 <= fy < ny):       # off the grid (or NaN): nothing within the gate
-        return best, best_d2
-    c = int(fx) * ny + int(fy)
-    for k in range(start[c], start[c + 1]):
-        q = members[k]
-        dx, dy = px - xy[q, 0], py - xy[q, 1]
-        d2 = dx * dx + dy * dy
-        if d2 < best_d2:
-            best, best_d2 = q, d2
-    return best, best_d2
-
-
-@kernel
-def _nearest_all(points, origin, cell, nx, ny, start, members, xy, gate, m, dist, idx):
-    """:func:`_nearest` of every row of ``points`` into ``dist`` (inf: none) and ``idx`` (``m``: none)."""
-    for n in range(len(points)):
-        q, d2 = _nearest(points[n, 0], points[n, 1], origin, cell, nx, ny, start, members, xy, gate)
-        dist[n] = math.sqrt(d2) if q >= 0 else np.inf
-        idx[n] = q if q >= 0 else m
-
 
 @kernel
 def _wrap(a):
@@ -164,10 +29,10 @@ def _wrap(a):
 
 
 @kernel
-def gauss_newton(source, xy, normals, on_line, origin, cell, nx, ny, start, members, grid_xy, poses, iterations,
+def gauss_newton(source, xy, normals, on_line, origin, cell, shape, reach, start, order, sorted_xy, poses, iterations,
                  damping, s2, gate, convergence):
-    """Damped, Geman-McClure weighted point-to-line Gauss-Newton of ``source`` (N, 2) onto ``xy`` (M, 2,
-    on the grid) from every row of ``poses`` (S, 3), in place: at most ``iterations`` steps per start; a start
+    """Damped, Geman-McClure weighted point-to-line Gauss-Newton of ``source`` (N, 2) onto ``xy`` (M, 2;
+    ``origin`` .. ``sorted_xy``: its :class:`PlanarGrid`'s arrays, :meth:`PlanarGrid.arrays`) from every row of ``poses`` (S, 3), in place: at most ``iterations`` steps per start; a start
     stops when its step (norm of dx, dy, dyaw) is below ``convergence`` or it has < 3 partners on a line
     (``on_line``, with unit ``normals`` (M, 2)) within ``gate`` m. Weights s2 / (s2 + r^2) squared
     (``s2`` = point sigma^2, m^2, r the point-to-line residual); the diagonal of the normal equations is
@@ -181,7 +46,7 @@ def gauss_newton(source, xy, normals, on_line, origin, cell, nx, ny, start, memb
             for n in range(len(source)):
                 wx = source[n, 0] * c - source[n, 1] * sn + x
                 wy = source[n, 0] * sn + source[n, 1] * c + y
-                j, _ = _nearest(wx, wy, origin, cell, nx, ny, start, members, grid_xy, gate)
+                j, _ = nearest_one(origin, cell, shape, reach, start, order, sorted_xy, wx, wy, gate)
                 if j < 0 or not on_line[j]:
                     continue
                 a0, a1 = normals[j, 0], normals[j, 1]
@@ -224,9 +89,10 @@ def gauss_newton(source, xy, normals, on_line, origin, cell, nx, ny, start, memb
 
 
 @kernel
-def evaluate(source, xy, normals, on_line, origin, cell, nx, ny, start, members, grid_xy, poses, gate,
+def evaluate(source, xy, normals, on_line, origin, cell, shape, reach, start, order, sorted_xy, poses, gate,
              dist, idx, fitness, rmse, score):
-    """Per pose (S, 3) of ``source`` (N, 2): the nearest grid point within ``gate`` of each point
+    """Per pose (S, 3) of ``source`` (N, 2): the nearest point of ``xy`` (M, 2; ``origin`` .. ``sorted_xy``:
+    its :class:`PlanarGrid`'s arrays) within ``gate`` of each point
     (``dist`` (S, N), inf when none; ``idx`` (S, N), len(xy) when none), the ``fitness`` (share of points
     with one), ``rmse`` (m) of their errors (point-to-line residual on a line, else the distance; NaN
     without partners) and ``score`` (mean over all points of the squared error, gate^2 without a
@@ -238,7 +104,7 @@ def evaluate(source, xy, normals, on_line, origin, cell, nx, ny, start, members,
         for n in range(len(source)):
             wx = source[n, 0] * c - source[n, 1] * sn + poses[s, 0]
             wy = source[n, 0] * sn + source[n, 1] * c + poses[s, 1]
-            j, d2 = _nearest(wx, wy, origin, cell, nx, ny, start, members, grid_xy, gate)
+            j, d2 = nearest_one(origin, cell, shape, reach, start, order, sorted_xy, wx, wy, gate)
             if j < 0:
                 dist[s, n], idx[s, n] = np.inf, m
                 sq_all += gate * gate
@@ -306,11 +172,11 @@ def warm_up() -> None:
     if _warm:
         return
     xy = np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.3, 0.0]])
-    grid = PointGrid.build(xy, 0.3)
-    grid.query(xy, 0.3)
+    grid = PlanarGrid(xy, 0.3)
+    grid.query(xy, distance_upper_bound=0.3)
     normals, on_line, poses = np.tile([0.0, 1.0], (4, 1)), np.ones(4, dtype=bool), np.zeros((1, 3))
-    gauss_newton(xy, xy, normals, on_line, *grid.args(0.3), poses, 1, np.ones(3), 0.0025, 0.3, 1e-4)
-    evaluate(xy, xy, normals, on_line, *grid.args(0.3), poses, 0.3, np.empty((1, 4)), np.empty((1, 4), dtype=np.int64),
+    gauss_newton(xy, xy, normals, on_line, *grid.arrays(), poses, 1, np.ones(3), 0.0025, 0.3, 1e-4)
+    evaluate(xy, xy, normals, on_line, *grid.arrays(), poses, 0.3, np.empty((1, 4)), np.empty((1, 4), dtype=np.int64),
              np.empty(1), np.empty(1), np.empty(1))
     voxel_means(xy, 0.1)
     _warm = True

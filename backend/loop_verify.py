@@ -17,19 +17,20 @@ from scipy.spatial import cKDTree
 
 from mmwave_slam.backend.config import LoopClosureConfig
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
-from mmwave_slam.backend.loop_kernels import PointGrid, evaluate, gauss_newton, voxel_means
+from mmwave_slam.backend.loop_kernels import evaluate, gauss_newton, voxel_means
 from mmwave_slam.backend.scan_view import ScanFans
 from mmwave_slam.frontend.icp import line_normals, point_to_line_covariance
+from mmwave_slam.frontend.planar_grid import PlanarGrid
 
 
 @dataclass
 class _Target:
-    """A submap prepared for registration: points (M, 2), their nearest-neighbour grid (for queries
-    within ``max_correspondence``), line normals, on-line mask and, when known, what its scans saw (``fans``,
+    """A submap prepared for registration: points (M, 2), their nearest-neighbour grid (cells of
+    ``max_correspondence`` listing every point within it: a query reads one cell), line normals, on-line mask and, when known, what its scans saw (``fans``,
     for the "visible" fitness)."""
 
     xy: np.ndarray
-    grid: PointGrid
+    grid: PlanarGrid
     normals: np.ndarray
     on_line: np.ndarray
     fans: ScanFans | None = None
@@ -38,7 +39,7 @@ class _Target:
     def build(cls, xy: np.ndarray, cfg: LoopClosureConfig, fans: ScanFans | None = None) -> "_Target":
         xy = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 2)
         normals, linearity = line_normals(xy, cKDTree(xy), xy, cfg.normal_neighbours, cfg.normal_radius)
-        return cls(xy, PointGrid.build(xy, cfg.max_correspondence), np.ascontiguousarray(normals),
+        return cls(xy, PlanarGrid(xy, cfg.max_correspondence, reach=cfg.max_correspondence), np.ascontiguousarray(normals),
                    np.ascontiguousarray(linearity >= cfg.min_linearity), fans)
 
 
@@ -61,7 +62,7 @@ def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, ite
     poses = np.array(poses, dtype=np.float64).reshape(-1, 3)
     damping = cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64)
     gate = float(cfg.max_correspondence)
-    gauss_newton(_points(source_xy), target.xy, target.normals, target.on_line, *target.grid.args(gate), poses,
+    gauss_newton(_points(source_xy), target.xy, target.normals, target.on_line, *target.grid.arrays(), poses,
                  int(iterations), damping, float(cfg.point_sigma ** 2), gate, float(cfg.convergence))
     return poses
 
@@ -75,7 +76,7 @@ def _evaluate(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: f
     s, n = len(poses), len(source)
     dist, idx = np.empty((s, n)), np.empty((s, n), dtype=np.int64)
     fitness, rmse, score = np.empty(s), np.empty(s), np.empty(s)
-    evaluate(source, target.xy, target.normals, target.on_line, *target.grid.args(gate), poses, float(gate),
+    evaluate(source, target.xy, target.normals, target.on_line, *target.grid.arrays(), poses, float(gate),
              dist, idx, fitness, rmse, score)
     return dist, idx, fitness, rmse, score
 
@@ -128,7 +129,7 @@ def covariance(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cfg: Lo
     ``query``: the (distances, indices) of :func:`_evaluate` at ``pose`` (1 x N each) when already made."""
     pose = np.asarray(pose, dtype=np.float64)
     world = _transform(_points(source_xy), pose[None])[0]
-    idx = (target.grid.query(world, cfg.max_correspondence) if query is None else (query[0][0], query[1][0]))[1]
+    idx = (target.grid.query(world, distance_upper_bound=cfg.max_correspondence) if query is None else (query[0][0], query[1][0]))[1]
     line = idx < len(target.xy)
     line[line] = target.on_line[idx[line]]
     floor = np.diag(np.square(cfg.sigma_floor))
@@ -206,7 +207,7 @@ def visible_fitness(source_xy: np.ndarray, target: _Target, pose: np.ndarray, cf
     world = _transform(_points(source_xy), np.asarray(pose, dtype=np.float64)[None])[0]
     if len(world) == 0:
         return 0.0, 0.0
-    dist, _ = target.grid.query(world, cfg.max_correspondence)
+    dist, _ = target.grid.query(world, distance_upper_bound=cfg.max_correspondence)
     seen = target.fans.covers(world, cfg.view_beam_gap, cfg.max_correspondence) | np.isfinite(dist)
     return float(np.isfinite(dist[seen]).mean()) if seen.any() else 0.0, float(seen.mean())
 

@@ -330,7 +330,7 @@ class _MapLines:
         whose partner lies on a line (linearity >= min_linearity); fits the partners' missing lines."""
         g = self.grid
         world, idx, use, fitted = _partners(
-            g.origin, g.cell, g.shape, g.start, g.order, g.sorted_xy, self.map_xy, source,
+            *g.arrays(), self.map_xy, source,
             math.cos(pose[2]), math.sin(pose[2]), float(pose[0]), float(pose[1]), float(gate), int(self.k),
             float(self.radius), float(self.min_linearity), self.normals, self.linearity, self.done)
         self.fitted += fitted
@@ -338,7 +338,7 @@ class _MapLines:
 
 
 @kernel
-def _partners(origin, cell, shape, start, order, sorted_xy, map_xy, source, c, s, tx, ty, gate, k, radius,
+def _partners(origin, cell, shape, reach, start, order, sorted_xy, map_xy, source, c, s, tx, ty, gate, k, radius,
               min_linearity, normals, linearity, done):
     """Scan points ``source`` (N,2) moved by (cos c, sin s, tx, ty) into the map frame -> (world (N,2),
     nearest map point strictly within ``gate`` (N,) (``len(map_xy)`` = none), whether that partner
@@ -358,12 +358,12 @@ def _partners(origin, cell, shape, start, order, sorted_xy, map_xy, source, c, s
         x, y = source[p, 0], source[p, 1]
         wx, wy = x * c + y * -s + tx, x * s + y * c + ty
         world[p, 0], world[p, 1] = wx, wy
-        if nearest_into(origin, cell, shape, start, order, sorted_xy, wx, wy, 1, gate, near_d, near_i) == 0:
+        if nearest_into(origin, cell, shape, reach, start, order, sorted_xy, wx, wy, 1, gate, near_d, near_i) == 0:
             continue
         j = near_i[0]
         idx[p] = j
         if not done[j]:
-            count = nearest_into(origin, cell, shape, start, order, sorted_xy, map_xy[j, 0], map_xy[j, 1], k,
+            count = nearest_into(origin, cell, shape, reach, start, order, sorted_xy, map_xy[j, 0], map_xy[j, 1], k,
                                  radius, best_d, best_i)
             normals[j, 0], normals[j, 1], linearity[j] = _fit_line(map_xy, best_i, count)
             done[j] = True

@@ -1,4 +1,4 @@
-"""The compiled loop-verification kernels against plain numpy / scipy references (backend/loop_kernels.py,
+"""The compiled loop-verification kernels against plain numpy / scipy references (backend/loop_kernels.py; their grid: tests/test_planar_grid.py;
 the scan-context distance of backend/place_recognition.py). Run with MMWAVE_SLAM_NO_JIT=1 too."""
 
 import numpy as np
@@ -6,45 +6,10 @@ import pytest
 from scipy.spatial import cKDTree
 
 from mmwave_slam.backend.config import LoopClosureConfig
-from mmwave_slam.backend.loop_kernels import PointGrid, voxel_means
+from mmwave_slam.backend.loop_kernels import voxel_means
 from mmwave_slam.backend.loop_verify import _evaluate, _gauss_newton, _Target, downsample
 from mmwave_slam.backend.place_recognition import shifted_distance
 from mmwave_slam.frontend.geometry import wrap_angle
-
-
-@pytest.mark.parametrize("spread", [0.5, 5.0, 400.0])        # 400 m: a sparse cloud, widened cells
-def test_grid_nearest_equals_kdtree(spread):
-    rng = np.random.default_rng(int(spread))
-    xy = rng.normal(0.0, spread, (300, 2))
-    xy[::7] = np.round(xy[::7], 1)                             # points on exact cell borders (and duplicates)
-    queries = np.concatenate([xy + rng.normal(0.0, 0.2, xy.shape), rng.uniform(-3 * spread, 3 * spread, (300, 2)),
-                              [[1e300, -1e300]]])
-    grid = PointGrid.build(xy, 0.3)
-    tree = cKDTree(xy)
-    for gate in (0.3, 0.1):
-        dist, idx = grid.query(queries, gate)
-        ref_dist, ref_idx = tree.query(queries, distance_upper_bound=gate)
-        np.testing.assert_array_equal(idx == len(xy), ref_idx == len(xy))
-        tie = idx != ref_idx                                    # equally near duplicates: the lowest index
-        np.testing.assert_array_equal(xy[idx[tie]], xy[ref_idx[tie]])
-        assert (idx[tie] < ref_idx[tie]).all()
-        np.testing.assert_allclose(dist, ref_dist, rtol=1e-15)
-    dist, idx = grid.query(np.array([[np.nan, 0.0], [0.0, np.inf]]))    # (cKDTree refuses these)
-    assert np.isinf(dist).all() and (idx == len(xy)).all()
-    assert grid.start[-1] <= 36 * len(xy)                       # every point listed in a few cells only
-    with pytest.raises(ValueError):
-        grid.query(queries, 0.31)                               # beyond the gate the grid was built for
-
-
-def test_grid_of_nothing_and_of_non_finite_points():
-    for xy in (np.zeros((0, 2)), np.array([[np.nan, 1.0], [np.inf, 0.0]])):
-        dist, idx = PointGrid.build(xy, 0.3).query(np.array([[0.0, 1.0], [5.0, 5.0]]))
-        assert np.isinf(dist).all() and (idx == len(xy)).all()
-    xy = np.array([[0.0, 0.0], [np.nan, 0.0], [0.1, 0.0]])      # a non-finite point is nobody's partner
-    _, idx = PointGrid.build(xy, 0.3).query(np.array([[0.04, 0.0], [0.09, 0.0]]))
-    np.testing.assert_array_equal(idx, [0, 2])
-    with pytest.raises(ValueError):
-        PointGrid.build(xy, 0.0)
 
 
 def _walls(rng):

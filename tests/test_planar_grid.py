@@ -1,4 +1,5 @@
-"""PlanarGrid (frontend/planar_grid.py): the same neighbours and distances as scipy's cKDTree."""
+"""PlanarGrid (frontend/planar_grid.py), both layouts: the same neighbours and distances as scipy's cKDTree.
+Run with MMWAVE_SLAM_NO_JIT=1 too."""
 
 from __future__ import annotations
 
@@ -60,3 +61,51 @@ def test_grid_rejects_bad_input():
         PlanarGrid(np.zeros((3, 2)), 0.1).query(np.zeros((1, 2)))
     with pytest.raises(ValueError, match="k >= 1"):
         PlanarGrid(np.zeros((3, 2)), 0.1).query(np.zeros((1, 2)), k=0, distance_upper_bound=1.0)
+
+
+@pytest.mark.parametrize("spread", [0.5, 5.0, 400.0])        # 400 m: a sparse cloud, widened cells
+def test_reach_grid_nearest_equals_kdtree(spread):
+    """The cell-list layout (reach > 0, loop verification): the nearest within the gate, ties to the lowest index."""
+    rng = np.random.default_rng(int(spread))
+    xy = rng.normal(0.0, spread, (300, 2))
+    xy[::7] = np.round(xy[::7], 1)                             # points on exact cell borders (and duplicates)
+    queries = np.concatenate([xy + rng.normal(0.0, 0.2, xy.shape), rng.uniform(-3 * spread, 3 * spread, (300, 2)),
+                              [[1e300, -1e300]]])
+    grid = PlanarGrid(xy, 0.3, reach=0.3)
+    tree = cKDTree(xy)
+    for gate in (0.3, 0.1):
+        dist, idx = grid.query(queries, distance_upper_bound=gate)
+        ref_dist, ref_idx = tree.query(queries, distance_upper_bound=gate)
+        np.testing.assert_array_equal(idx == len(xy), ref_idx == len(xy))
+        tie = idx != ref_idx                                    # equally near duplicates: the lowest index
+        np.testing.assert_array_equal(xy[idx[tie]], xy[ref_idx[tie]])
+        assert (idx[tie] < ref_idx[tie]).all()
+        np.testing.assert_allclose(dist, ref_dist, rtol=1e-15)
+    dist, idx = grid.query(np.array([[np.nan, 0.0], [0.0, np.inf]]), distance_upper_bound=0.3)    # (cKDTree refuses these)
+    assert np.isinf(dist).all() and (idx == len(xy)).all()
+    assert len(grid.order) <= 36 * len(xy)                       # every point listed in a few cells only
+    with pytest.raises(ValueError):
+        grid.query(queries, distance_upper_bound=0.31)                               # beyond the gate the grid was built for
+
+
+def test_reach_grid_of_nothing_and_of_non_finite_points():
+    for xy in (np.zeros((0, 2)), np.array([[np.nan, 1.0], [np.inf, 0.0]])):
+        dist, idx = PlanarGrid(xy, 0.3, reach=0.3).query(np.array([[0.0, 1.0], [5.0, 5.0]]), distance_upper_bound=0.3)
+        assert np.isinf(dist).all() and (idx == len(xy)).all()
+    xy = np.array([[0.0, 0.0], [np.nan, 0.0], [0.1, 0.0]])      # a non-finite point is nobody's partner
+    _, idx = PlanarGrid(xy, 0.3, reach=0.3).query(np.array([[0.04, 0.0], [0.09, 0.0]]), distance_upper_bound=0.3)
+    np.testing.assert_array_equal(idx, [0, 2])
+    with pytest.raises(ValueError):
+        PlanarGrid(xy, 0.3, reach=-1.0)
+
+
+@pytest.mark.parametrize("k", [1, 5])
+def test_reach_grid_k_nearest_equal_the_kd_trees(k):
+    rng = np.random.default_rng(5)
+    xy = np.vstack([np.column_stack([rng.uniform(-3, 3, 400), rng.normal(0.5, 0.02, 400)]), rng.uniform(-3, 3, (100, 2))])
+    queries = np.vstack([xy[:60] + rng.normal(0, 0.1, (60, 2)), rng.uniform(-4, 4, (60, 2))])
+    for bound in (0.3, 0.17):
+        d_grid, i_grid = PlanarGrid(xy, 0.3, reach=0.3).query(queries, k=k, distance_upper_bound=bound)
+        d_tree, i_tree = cKDTree(xy).query(queries, k=k, distance_upper_bound=bound)
+        np.testing.assert_array_equal(d_grid, d_tree)
+        np.testing.assert_array_equal(i_grid, i_tree)
