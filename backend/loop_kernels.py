@@ -32,7 +32,7 @@ def _wrap(a):
 def gauss_newton(source, xy, normals, on_line, origin, cell, shape, reach, start, order, sorted_xy, poses, iterations,
                  damping, s2, gate, convergence):
     """Damped, Geman-McClure weighted point-to-line Gauss-Newton of ``source`` (N, 2) onto ``xy`` (M, 2;
-    ``origin`` .. ``sorted_xy``: its :class:`PlanarGrid`'s arrays, :meth:`PlanarGrid.arrays`) from every row of ``poses`` (S, 3), in place: at most ``iterations`` steps per start; a start
+    ``origin`` .. ``sorted_xy``: its :class:`PlanarGrid`'s arrays, :meth:`PlanarGrid.arrays`, reach >= ``gate``) from every row of ``poses`` (S, 3), in place: at most ``iterations`` steps per start; a start
     stops when its step (norm of dx, dy, dyaw) is below ``convergence`` or it has < 3 partners on a line
     (``on_line``, with unit ``normals`` (M, 2)) within ``gate`` m. Weights s2 / (s2 + r^2) squared
     (``s2`` = point sigma^2, m^2, r the point-to-line residual); the diagonal of the normal equations is
@@ -92,7 +92,7 @@ def gauss_newton(source, xy, normals, on_line, origin, cell, shape, reach, start
 def evaluate(source, xy, normals, on_line, origin, cell, shape, reach, start, order, sorted_xy, poses, gate,
              dist, idx, fitness, rmse, score):
     """Per pose (S, 3) of ``source`` (N, 2): the nearest point of ``xy`` (M, 2; ``origin`` .. ``sorted_xy``:
-    its :class:`PlanarGrid`'s arrays) within ``gate`` of each point
+    its :class:`PlanarGrid`'s arrays, reach >= ``gate``) within ``gate`` of each point
     (``dist`` (S, N), inf when none; ``idx`` (S, N), len(xy) when none), the ``fitness`` (share of points
     with one), ``rmse`` (m) of their errors (point-to-line residual on a line, else the distance; NaN
     without partners) and ``score`` (mean over all points of the squared error, gate^2 without a
@@ -172,11 +172,11 @@ def warm_up() -> None:
     if _warm:
         return
     xy = np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.3, 0.0]])
-    grid = PlanarGrid(xy, 0.3)
+    grid = PlanarGrid(xy, 0.3, reach=0.3)
     grid.query(xy, distance_upper_bound=0.3)
     normals, on_line, poses = np.tile([0.0, 1.0], (4, 1)), np.ones(4, dtype=bool), np.zeros((1, 3))
-    gauss_newton(xy, xy, normals, on_line, *grid.arrays(), poses, 1, np.ones(3), 0.0025, 0.3, 1e-4)
-    evaluate(xy, xy, normals, on_line, *grid.arrays(), poses, 0.3, np.empty((1, 4)), np.empty((1, 4), dtype=np.int64),
+    gauss_newton(xy, xy, normals, on_line, *grid.arrays(0.3), poses, 1, np.ones(3), 0.0025, 0.3, 1e-4)
+    evaluate(xy, xy, normals, on_line, *grid.arrays(0.3), poses, 0.3, np.empty((1, 4)), np.empty((1, 4), dtype=np.int64),
              np.empty(1), np.empty(1), np.empty(1))
     voxel_means(xy, 0.1)
     _warm = True

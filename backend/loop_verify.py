@@ -62,7 +62,7 @@ def _gauss_newton(source_xy: np.ndarray, target: _Target, poses: np.ndarray, ite
     poses = np.array(poses, dtype=np.float64).reshape(-1, 3)
     damping = cfg.point_sigma ** 2 / np.asarray(cfg.max_variance, dtype=np.float64)
     gate = float(cfg.max_correspondence)
-    gauss_newton(_points(source_xy), target.xy, target.normals, target.on_line, *target.grid.arrays(), poses,
+    gauss_newton(_points(source_xy), target.xy, target.normals, target.on_line, *target.grid.arrays(gate), poses,
                  int(iterations), damping, float(cfg.point_sigma ** 2), gate, float(cfg.convergence))
     return poses
 
@@ -76,7 +76,7 @@ def _evaluate(source_xy: np.ndarray, target: _Target, poses: np.ndarray, gate: f
     s, n = len(poses), len(source)
     dist, idx = np.empty((s, n)), np.empty((s, n), dtype=np.int64)
     fitness, rmse, score = np.empty(s), np.empty(s), np.empty(s)
-    evaluate(source, target.xy, target.normals, target.on_line, *target.grid.arrays(), poses, float(gate),
+    evaluate(source, target.xy, target.normals, target.on_line, *target.grid.arrays(gate), poses, float(gate),
              dist, idx, fitness, rmse, score)
     return dist, idx, fitness, rmse, score
 

@@ -68,9 +68,12 @@ class PlanarGrid:
         dist, idx = _knn(*self.arrays(), x, int(k), float(distance_upper_bound), self.n)
         return (dist[:, 0], idx[:, 0]) if k == 1 else (dist, idx)
 
-    def arrays(self) -> tuple:
-        """The grid as kernels take it, for :func:`nearest_into`: (origin (2,) m, cell m, shape (nx, ny),
-        reach m, start, order, sorted_xy (m))."""
+    def arrays(self, bound: float | None = None) -> tuple:
+        """The grid as kernels take it, for :func:`nearest_into` / :func:`nearest_one`: (origin (2,) m,
+        cell m, shape (nx, ny), reach m, start, order, sorted_xy (m)). ``bound`` (m): the queries'
+        bound, checked against the reach (:func:`nearest_one` needs ``0 < bound <= reach``)."""
+        if bound is not None and not 0 < bound <= self.reach:
+            raise ValueError(f"PlanarGrid: bound {bound} m outside (0, {self.reach}] (the grid's reach)")
         return self.origin, self.cell, self.shape, self.reach, self.start, self.order, self.sorted_xy
 
 
@@ -198,13 +201,12 @@ def nearest_into(origin, cell, shape, reach, start, order, sorted_xy, qx, qy, k,
 
 @kernel
 def nearest_one(origin, cell, shape, reach, start, order, sorted_xy, qx, qy, bound):
-    """The nearest indexed point strictly within ``bound`` (m) of (qx, qy), for other kernels: (row
-    index, squared distance m^2), (-1, bound^2) when none; the lowest index of equally near ones.
-    :func:`nearest_into` with k = 1 kept in registers: one cell when ``bound`` <= the grid's reach
-    (the hot path of loop verification), else the ring search."""
+    """The nearest indexed point strictly within ``bound`` (m) of (qx, qy) on a grid with ``reach`` >=
+    ``bound`` (:meth:`PlanarGrid.arrays` checks that; beyond it use :func:`nearest_into`), for other
+    kernels: (row index, squared distance m^2), (-1, bound^2) when none; the lowest index of equally
+    near ones. Reads the query's cell only, best kept in registers (the hot path of loop
+    verification: no check or fallback here, they cost ~20 % of its time)."""
     best, best_d2 = -1, bound * bound
-    if bound > reach:
-        return _nearest_rings(origin, cell, shape, reach, start, order, sorted_xy, qx, qy, bound)
     fx, fy = (qx - origin[0]) / cell, (qy - origin[1]) / cell
     if not (0.0 <= fx < shape[0] and 0.0 <= fy < shape[1]):     # off the grid (or NaN): none within reach
         return best, best_d2
@@ -215,15 +217,6 @@ def nearest_one(origin, cell, shape, reach, start, order, sorted_xy, qx, qy, bou
         if d2 < best_d2:
             best, best_d2 = order[j], d2
     return best, best_d2
-
-
-@kernel
-def _nearest_rings(origin, cell, shape, reach, start, order, sorted_xy, qx, qy, bound):
-    """:func:`nearest_one` by the ring search of :func:`nearest_into`."""
-    near_d, near_i = np.empty(1), np.empty(1, dtype=np.int64)
-    if nearest_into(origin, cell, shape, reach, start, order, sorted_xy, qx, qy, 1, bound, near_d, near_i):
-        return near_i[0], near_d[0]
-    return -1, bound * bound
 
 
 @kernel

@@ -109,3 +109,13 @@ def test_reach_grid_k_nearest_equal_the_kd_trees(k):
         d_tree, i_tree = cKDTree(xy).query(queries, k=k, distance_upper_bound=bound)
         np.testing.assert_array_equal(d_grid, d_tree)
         np.testing.assert_array_equal(i_grid, i_tree)
+
+
+def test_kernel_arrays_check_the_bound_against_the_reach():
+    grid = PlanarGrid(np.zeros((3, 2)), 0.3, reach=0.3)
+    assert len(grid.arrays(0.3)) == 7
+    for bound in (0.31, 0.0):
+        with pytest.raises(ValueError, match="reach"):
+            grid.arrays(bound)
+    with pytest.raises(ValueError, match="reach"):
+        PlanarGrid(np.zeros((3, 2)), 0.3).arrays(0.1)          # no reach: nearest_one does not apply
