@@ -123,8 +123,9 @@ def add_run(sub: Sub) -> None:
     parser.add_argument("--reference", help="ground truth outside the log: TUM file or CARMEN *.gfs.log")
     parser.add_argument("--max-duration", type=float, help="stop after this many seconds of data (a prefix run)")
     parser.add_argument("--pace", type=float, metavar="X", help="replay at X times real time (1 = as recorded, as a live "
-                        "run sees the data: latencies then include no waiting behind a replay that runs ahead of time; "
-                        "default: as fast as possible)")
+                        "run sees the data: latencies then include no waiting behind a replay that runs ahead of time, and "
+                        "the keyframe work runs on the worker thread as live (pipeline.keyframe_worker: auto); "
+                        "default: as fast as possible, keyframe work inline)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--rerun", metavar="FILE.rrd|spawn", help="log the run to rerun (a .rrd file or a viewer)")
     parser.add_argument("--out", required=True, help="output folder")
