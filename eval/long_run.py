@@ -15,7 +15,8 @@ quarter and per 5-minute window of data time:
   (iSAM2 estimate right after each keyframe), after one SE(2) alignment of the whole run.
 
 The command line simulates in a spawned child process into ``DIR/long_run.mcap`` and streams that
-recording back (``open_log(...).events()``), so the RSS columns are the pipeline's own memory.
+recording back (``open_log(...).events()``), so the RSS columns are the pipeline's own memory;
+``--bag FILE`` streams an earlier recording instead (``--minutes`` / ``--seed`` are then the file's).
 Memory composition at the end (bytes of numpy arrays held by the simulated events - 0 when streamed -,
 the keyframe / candidate scans, the frame records) is reported so a growth can be attributed. Wall times depend on
 the machine's load; the process CPU time is reported beside the wall time.
@@ -317,6 +318,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=None, help="SLAM config YAML (default configs/slam.yaml)")
     ap.add_argument("--window", type=float, default=WINDOW_S, help="window of the second table (s)")
     ap.add_argument("--out", required=True, help="output folder (long_run.json)")
+    ap.add_argument("--bag", type=Path, default=None,
+                    help="stream this recording (an earlier run's long_run.mcap) instead of simulating one")
     ap.add_argument("--probe", type=float, nargs="*", default=(), metavar="S",
                     help="data times (s) to count the bytes per structure at (eval/memory_probe.py)")
     args = ap.parse_args(argv)
@@ -328,7 +331,12 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        bag = simulate_to_bag(args.minutes, args.seed, out / "long_run.mcap")
+        if args.bag is not None:
+            if not args.bag.is_file():
+                raise OSError(f"--bag {args.bag}: no such file")
+            bag = args.bag
+        else:
+            bag = simulate_to_bag(args.minutes, args.seed, out / "long_run.mcap")
         sim_s = time.perf_counter() - t0
     except (ValueError, OSError) as exc:     # ConfigError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
