@@ -21,25 +21,32 @@ is raised; the graph then equals the graph before the call and takes the next up
 exception escaping the update (KeyboardInterrupt, an error in a patched hook) is rolled back the
 same way and re-raised unchanged: a half-done update must never stay behind, or iSAM2 keeps the
 new key while it is still queued and every later update fails with "key already exists".
+
+Memory: Python objects are kept only for what the graph holds. A factor's record lives while it is
+queued or in iSAM2; one removed for good keeps only a spilled row (backend/factor_log.py;
+:attr:`PoseGraph.records` still gives every id). Update times and the committed poses' initial
+guesses are rows of :class:`~mmwave_slam.backend.spill_rows.SpillRows` tables, the keys an
+``array('q')``; so RAM grows with the poses and factors in the graph, not with the updates or the
+factors replaced (the reduced graph fuses an edge per attached keyframe).
 """
 
 from __future__ import annotations
 
 import time
+from array import array
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 
 import gtsam
 import numpy as np
 
 from mmwave_slam.backend.config import GraphConfig, OptimizeConfig
+from mmwave_slam.backend.factor_log import KINDS, FactorLog, FactorRecord
 from mmwave_slam.backend.g2o import write_g2o
 from mmwave_slam.backend.kinematics import tangent_covariance
 from mmwave_slam.backend.optimize import OptimizeResult, optimize_graph
-
-KINDS = ("prior", "wheel", "icp", "doppler", "loop", "odometry")
-
+from mmwave_slam.backend.row_views import FloatColumn
+from mmwave_slam.backend.spill_rows import SpillRows
 
 MAX_FAILURES_KEPT = 50   # failure messages kept in PoseGraph.failures (all are counted)
 
@@ -52,23 +59,6 @@ class GraphUpdateError(RuntimeError):
         super().__init__(f"iSAM2 update failed and was rolled back (discarded poses {list(keys)}, "
                          f"factors {list(kinds)}): {reason}")
         self.reason, self.keys, self.kinds = reason, keys, kinds
-
-
-@dataclass(eq=False)
-class FactorRecord:
-    """A factor the graph holds or held: ``kind`` in :data:`KINDS`, keys, measurement (x, y, yaw),
-    covariance in gtsam's tangent (m^2, rad^2), ``slot`` in iSAM2 (None until updated)."""
-
-    id: int
-    kind: str
-    keys: tuple[int, ...]
-    measured: np.ndarray
-    covariance: np.ndarray
-    robust: bool
-    factor: gtsam.NonlinearFactor | None        # None once removed from iSAM2 (memory freed)
-    gaussian: gtsam.NonlinearFactor | None
-    slot: int | None = None
-    active: bool = True
 
 
 def pose2(p) -> gtsam.Pose2:
@@ -103,16 +93,17 @@ class PoseGraph:
         params.relinearizeSkip = cfg.relinearize_skip
         params.setFactorization(cfg.factorization.upper())
         self.isam = gtsam.ISAM2(params)
-        self.records: list[FactorRecord] = []
-        self.update_seconds: list[float] = []
+        self._log = FactorLog()
+        self._update_s = SpillRows(1, prefix="mmwave-updates-")
         self.update_failures: Counter = Counter()   # rolled-back updates by reason (first line of gtsam's error)
         self.failures: list[str] = []               # their messages (the first MAX_FAILURES_KEPT)
         self._params = params
-        self._initial: dict[int, np.ndarray] = {}
+        self._pending: dict[int, np.ndarray] = {}   # queued pose key -> initial guess (x, y, yaw)
+        self._initial = SpillRows(3, prefix="mmwave-initial-")   # initial guess of committed key _keys[i], row i
         self._new_values = gtsam.Values()
         self._new_factors: list[FactorRecord] = []
         self._remove: list[FactorRecord] = []
-        self._keys: list[int] = []
+        self._keys = array("q")                     # pose keys in insertion order (committed, then queued)
         self._estimate: gtsam.Values | None = None
         self._poses: np.ndarray | None = None
         self._latest: np.ndarray | None = None
@@ -123,12 +114,12 @@ class PoseGraph:
         """Queue a new pose ``key`` with its initial guess (x, y, yaw) in ``map``; the first one gets
         the gauge prior (``config.prior_sigmas``). Raises ValueError for a key already present."""
         key = int(key)
-        if key in self._initial:
+        if self.has_key(key):
             raise ValueError(f"pose {key} is already in the graph")
         guess = np.asarray(initial, dtype=np.float64)
         if guess.shape != (3,) or not np.all(np.isfinite(guess)):
             raise ValueError(f"pose {key}: initial guess must be 3 finite numbers, got {initial}")
-        self._initial[key] = guess
+        self._pending[key] = guess
         self._keys.append(key)
         self._new_values.insert(key, pose2(guess))
         if len(self._keys) == 1:
@@ -148,7 +139,7 @@ class PoseGraph:
         if kind not in KINDS[1:]:
             raise ValueError(f"unknown factor kind '{kind}' (allowed: {', '.join(KINDS[1:])})")
         for key in (i, j):
-            if int(key) not in self._initial:
+            if not self.has_key(int(key)):
                 raise ValueError(f"{kind} factor {i}->{j}: pose {key} was never added")
         delta = np.asarray(delta, dtype=np.float64)
         if delta.shape != (3,) or not np.all(np.isfinite(delta)):
@@ -167,14 +158,15 @@ class PoseGraph:
     def remove_factor(self, factor_id: int) -> None:
         """Remove a factor: at once if not yet in iSAM2, else through ``removeFactorIndices`` in
         the next :meth:`update`. Raises ValueError for an unknown or already removed id, or a prior."""
-        if not 0 <= factor_id < len(self.records) or not self.records[factor_id].active:
+        rec = self._log.get(factor_id)
+        if rec is None or not rec.active:
             raise ValueError(f"no active factor with id {factor_id}")
-        rec = self.records[factor_id]
         if rec.kind == "prior":
             raise ValueError("the gauge prior cannot be removed")
         rec.active = False
         if rec.slot is None:
             self._new_factors.remove(rec)
+            self._log.drop(rec)
         else:
             self._remove.append(rec)
 
@@ -197,11 +189,14 @@ class PoseGraph:
             self._rollback(exc)
             raise
         self._latest = latest
-        self.update_seconds.append(time.perf_counter() - start)
+        self._update_s.append((time.perf_counter() - start,))
         for rec, slot in zip(self._new_factors, result.getNewFactorsIndices()):
             rec.slot = int(slot)
-        for rec in self._remove:   # out of iSAM2 for good and never read again: free the C++ factors (~0.5 kB each)
-            rec.factor = rec.gaussian = None
+        for rec in self._remove:   # out of iSAM2 for good and never read again: only its row stays
+            self._log.drop(rec)
+        for key in self._keys[len(self._initial):]:
+            self._initial.append(self._pending[key])
+        self._pending = {}
         self._new_factors, self._remove, self._new_values = [], [], gtsam.Values()
         self._estimate, self._poses = None, None
         return result
@@ -212,12 +207,11 @@ class PoseGraph:
         keys = tuple(int(k) for k in self._new_values.keys())
         kinds = tuple(rec.kind for rec in self._new_factors)
         for rec in self._new_factors:
-            rec.active = False
+            self._log.drop(rec)
         for rec in self._remove:
             rec.active = True
-        for key in keys:
-            del self._initial[key]
-        self._keys = [k for k in self._keys if k not in set(keys)]
+        del self._keys[len(self._initial):]     # the queued keys are the newest ones
+        self._pending = {}
         self._new_factors, self._remove, self._new_values = [], [], gtsam.Values()
         return keys, kinds
 
@@ -226,7 +220,23 @@ class PoseGraph:
     @property
     def keys(self) -> list[int]:
         """Pose keys in insertion order (including queued ones)."""
-        return list(self._keys)
+        return self._keys.tolist()
+
+    @property
+    def records(self):
+        """Every factor ever queued, by id (a read-only sequence of :class:`FactorRecord`): the live
+        record while the factor is queued or in iSAM2, else one rebuilt from its spilled row
+        (``factor``, ``gaussian``, ``slot`` None, ``active`` False; backend/factor_log.py)."""
+        return self._log.records
+
+    @property
+    def update_seconds(self) -> FloatColumn:
+        """Wall time (s) of every :meth:`update`, in order (a read-only sequence; ``np.asarray`` reads it)."""
+        return FloatColumn(self._update_s)
+
+    def has_key(self, key: int) -> bool:
+        """Whether pose ``key`` is in the graph (committed or queued)."""
+        return key in self._pending or bool(self.isam.valueExists(key))
 
     @property
     def latest(self) -> np.ndarray:
@@ -250,7 +260,7 @@ class PoseGraph:
         if self._poses is None:
             values = self.estimate()
             self._poses = np.asarray(gtsam.utilities.extractPose2(values), dtype=np.float64).reshape(-1, 3)
-            if list(values.keys()) != self._keys[: len(self._poses)]:   # keys not 0, 1, ... in order
+            if list(values.keys()) != self._keys[: len(self._poses)].tolist():   # keys not 0, 1, ... in order
                 self._poses = np.array([as_array(values.atPose2(k)) for k in self._keys if values.exists(k)])
         return self._poses.copy()
 
@@ -268,11 +278,14 @@ class PoseGraph:
     def factor_chi2(self, factor_id: int, values: gtsam.Values | None = None) -> float:
         """Squared Mahalanobis residual of a factor's Gaussian part at ``values`` (default: now)."""
         values = self.estimate() if values is None else values
-        return 2.0 * float(self.records[factor_id].gaussian.error(values))
+        rec = self._log.get(factor_id)
+        if rec is None or rec.gaussian is None:
+            raise ValueError(f"factor {factor_id} is not in the graph")
+        return 2.0 * float(rec.gaussian.error(values))
 
     def factors(self, kind: str | None = None) -> list[FactorRecord]:
         """Active factors (optionally of one kind) in insertion order."""
-        return [r for r in self.records if r.active and (kind is None or r.kind == kind)]
+        return [r for r in self._log.live.values() if r.active and (kind is None or r.kind == kind)]
 
     def nonlinear_graph(self, robust: bool = True) -> gtsam.NonlinearFactorGraph:
         """The active factors as a batch graph (robust models kept or replaced by their Gaussian)."""
@@ -323,9 +336,9 @@ class PoseGraph:
             theta = gtsam.Values()
         keys, kinds = self.discard_pending()
         values = gtsam.Values()
-        for key in self._keys:
-            values.insert(key, theta.atPose2(key) if theta.exists(key) else pose2(self._initial[key]))
-        committed = [rec for rec in self.records if rec.active and rec.slot is not None]
+        for i, key in enumerate(self._keys):
+            values.insert(key, theta.atPose2(key) if theta.exists(key) else pose2(self._initial.row(i)))
+        committed = [rec for rec in self._log.live.values() if rec.active and rec.slot is not None]
         graph = gtsam.NonlinearFactorGraph()
         for rec in committed:
             graph.add(rec.factor)
@@ -342,8 +355,6 @@ class PoseGraph:
         return error
 
     def _queue(self, kind, keys, measured, cov, robust, factor, gaussian) -> int:
-        rec = FactorRecord(len(self.records), kind, keys, np.asarray(measured, dtype=np.float64), cov,
-                           robust, factor, gaussian)
-        self.records.append(rec)
+        rec = self._log.add(kind, keys, measured, cov, robust, factor, gaussian)
         self._new_factors.append(rec)
         return rec.id

@@ -116,6 +116,24 @@ class SpillRows:
         """Column(s) ``j`` of every row."""
         return self.array()[:, j]
 
+    def assign(self, start: int, rows) -> None:
+        """Overwrite rows ``start .. start + len(rows) - 1`` (an (N, width) array-like; all must exist):
+        rows in RAM in place, spilled ones in the scratch file (the cached chunk is dropped)."""
+        rows = np.asarray(rows, dtype=np.float64).reshape(-1, self.width)
+        stop = start + len(rows)
+        if start < 0 or stop > len(self):
+            raise IndexError(f"rows {start}..{stop - 1} of {len(self)}")
+        if stop > self.ram_base:
+            lo = max(start, self.ram_base)
+            self._ram[lo - self.ram_base: stop - self.ram_base] = rows[lo - start:]
+        if start < self.ram_base:
+            if self._file is None:
+                raise OSError("spilled rows: the table was closed, its scratch file is gone")
+            upto = min(stop, self.ram_base)
+            self._file.seek(start * self.width * 8)
+            self._file.write(np.ascontiguousarray(rows[: upto - start]).tobytes())
+            self._cached = None
+
     def close(self) -> None:
         """Delete the scratch file (the spilled rows are gone afterwards)."""
         if self._file is not None:

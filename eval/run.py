@@ -257,17 +257,17 @@ def keyframe_arrays(pipe: SlamPipeline, poses: dict) -> tuple[list[int], np.ndar
     from the keyframe selector (a keyframe whose update was lost after its graph update); keys with
     neither are left out. The last dict counts the mismatches (lists of keys)."""
     by_key = {u.key: u.keyframe for u in pipe.updates}
-    selected = {kf.key: kf for kf in pipe.backend.selector.keyframes}
+    selected = pipe.backend.selector.keyframes      # keyframe key = index (rebuilt from its row when read)
     keys, no_update, unknown = [], [], []
     for key in sorted(poses):
         if key in by_key:
             keys.append(key)
-        elif key in selected:
+        elif 0 <= key < len(selected):
             keys.append(key)
             no_update.append(key)
         else:
             unknown.append(key)
-    frames = [by_key.get(k, selected.get(k)) for k in keys]
+    frames = [by_key[k] if k in by_key else selected[k] for k in keys]
     kf_t = np.array([f.t for f in frames], dtype=np.float64)
     kf = np.array([poses[k] for k in keys], dtype=np.float64).reshape(-1, 3)
     kf_odom = np.array([f.odom for f in frames], dtype=np.float64).reshape(-1, 3)

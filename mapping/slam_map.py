@@ -16,6 +16,14 @@ Drawing is deferred: the listeners only record scans and poses, and the work is 
 grid is read (:attr:`SlamMap.grid`, :meth:`SlamMap.save`). A reader therefore always sees every
 keyframe at its newest pose, while an offline run that reads the map once draws each keyframe
 once instead of once per loop closure (docs/performance.md "Pipeline profile").
+
+Per keyframe the map keeps one float64 row (x, y, yaw, state) in a
+:class:`~mmwave_slam.backend.spill_rows.SpillRows` table (old rows in a scratch file, RAM bounded on
+a run of any length; a pose notification rewrites the rows it moves): the newest pose of a keyframe
+not drawn yet, or of a drawn one that moved since the last drawing. Keys 0, 1, ... added in order
+(the pipeline's) are their own row; another key gets a row through a small dict. Only scans given to
+:meth:`SlamMap.add` directly are kept per key (in :attr:`SlamMap.scans`). Pending keyframes are
+drawn in row order (= key order for the pipeline, as the insertion order before).
 """
 
 from __future__ import annotations
@@ -25,24 +33,33 @@ from typing import Callable
 
 import numpy as np
 
+from mmwave_slam.backend.spill_rows import SpillRows
 from mmwave_slam.frontend.scan import MergedScan
 from mmwave_slam.mapping.config import MappingConfig
 from mmwave_slam.mapping.grid import OccupancyGrid, Rays
 from mmwave_slam.mapping.map_io import save_map
 
 
+NEW, DRAWN, MOVED = 1.0, 2.0, 3.0   # row state: recorded not drawn / drawn / drawn, moved since (0: no keyframe)
+
+
 class SlamMap:
     """An :class:`OccupancyGrid` of keyframes (key -> scan) that follows the graph's poses."""
 
-    def __init__(self, config: MappingConfig | None = None):
+    def __init__(self, config: MappingConfig | None = None, chunk: int = 4096):
         self.config = config or MappingConfig()
         self._grid = OccupancyGrid(self.config.grid)
-        self.scans: dict[int, Callable[[], MergedScan]] = {}   # key -> its scan (read when drawn)
+        #: scans given to :meth:`add` directly (key -> callable); keys from the attached pipeline read its store
+        self.scans: dict[int, Callable[[], MergedScan]] = {}
         self._pipeline = None
         self.redrawn = 0        # keyframes re-drawn at a moved pose (update_poses)
         self.draws = 0          # keyframe drawings in total (new + re-drawn): the work done
-        self._new: dict[int, np.ndarray] = {}      # key -> pose: recorded, not drawn yet
-        self._moved: dict[int, np.ndarray] = {}    # key -> newest pose of a drawn keyframe
+        self._rows = SpillRows(4, chunk, prefix="mmwave-map-")   # per row: x, y, yaw (newest pose), state
+        self._seq = 0                           # keys 0 .. _seq - 1 are rows 0 .. _seq - 1
+        self._other: dict[int, int] = {}        # any other key -> its row
+        self._keys_of: dict[int, int] = {}      # row -> key for the rows in _other
+        self._n_new = 0                         # rows in state NEW
+        self._n_moved = 0                       # rows in state MOVED
 
     def attach(self, pipeline) -> "SlamMap":
         """Register this map's listeners on a SlamPipeline; returns self."""
@@ -60,59 +77,84 @@ class SlamMap:
     @property
     def pending(self) -> int:
         """Keyframes recorded but not drawn yet, plus drawn ones waiting for a pose update."""
-        return len(self._new) + len(self._moved)
+        return self._n_new + self._n_moved
+
+    def __len__(self) -> int:
+        """Keyframes recorded."""
+        return len(self._rows)
 
     def on_keyframe(self, update) -> None:
         """Record a new keyframe (a KeyframeUpdate: ``key``, ``pose``, ``keyframe.scan``); attached to
         a pipeline, its scan is read from the pipeline's store when drawn."""
         pipe = self._pipeline
         if pipe is not None and hasattr(pipe, "keyframe_scan"):
-            self.add(update.key, update.pose, lambda k=update.key: pipe.keyframe_scan(k))
+            self._record(update.key, update.pose)
+            self.scans.pop(update.key, None)
         else:
             self.add(update.key, update.pose, update.keyframe.scan)
 
     def add(self, key: int, pose, scan: MergedScan | Callable[[], MergedScan]) -> None:
         """Record keyframe ``key``'s scan (or a callable returning it, called whenever it is drawn)
         at ``pose`` (replaces an earlier drawing of the same key)."""
+        self._record(key, pose)
+        self.scans[key] = scan if callable(scan) else (lambda s=scan: s)
+
+    def _record(self, key: int, pose) -> None:
         pose = np.asarray(pose, dtype=np.float64).reshape(3)
         if not np.isfinite(pose).all():
             raise ValueError(f"keyframe pose must be finite, got {pose.tolist()}")
-        self.scans[key] = scan if callable(scan) else (lambda s=scan: s)
-        self._moved.pop(key, None)
-        self._new[key] = pose.copy()
+        row = self._row(key)
+        if row is None:
+            row = len(self._rows)
+            if key == row and not self._other:
+                self._seq += 1
+            else:
+                self._other[key], self._keys_of[row] = row, key
+            self._rows.append((*pose, 0.0))
+        self._set_state(np.array([row]), NEW, pose[None])
 
     def on_poses_changed(self, poses: dict[int, np.ndarray]) -> None:
         """Move the keyframes to new poses (unknown keys ignored); when drawn, only those that moved
         beyond the grid's thresholds are re-drawn."""
-        for key, pose in poses.items():
-            if key not in self.scans:
-                continue
-            pose = np.asarray(pose, dtype=np.float64).reshape(3).copy()
-            if key in self._new:
-                self._new[key] = pose
-            else:
-                self._moved[key] = pose
+        if not poses or not len(self._rows):
+            return
+        keys = np.fromiter(poses.keys(), dtype=np.int64, count=len(poses))
+        rows = np.where((keys >= 0) & (keys < self._seq), keys, -1)
+        for i in np.flatnonzero(rows < 0) if self._other else ():
+            rows[i] = self._other.get(int(keys[i]), -1)
+        known = np.flatnonzero(rows >= 0)
+        if known.size == 0:
+            return
+        new = np.array([np.asarray(poses[int(k)], dtype=np.float64).reshape(3) for k in keys[known]])
+        self._set_state(rows[known], None, new)
 
     def flush(self) -> None:
         """Do the pending drawing: re-draw moved keyframes, then draw the new ones."""
-        if self._moved:
-            moved, self._moved = self._moved, {}
-            n = len(self._grid.update_poses(moved))
+        if not self.pending:
+            return
+        table = self._rows.array()
+        if self._n_moved:
+            moved = np.flatnonzero(table[:, 3] == MOVED)
+            n = len(self._grid.update_poses({self._key(r): table[r, :3].copy() for r in moved}))
             self.redrawn += n
             self.draws += n
-        if self._new:
-            new, self._new = self._new, {}
-            for key, pose in new.items():
-                _draw(self._grid, key, pose, self.scans[key], self.config)
-            self.draws += len(new)
+        new = np.flatnonzero(table[:, 3] == NEW)
+        for r in new:
+            key = self._key(r)
+            _draw(self._grid, key, table[r, :3].copy(), self._scan_of(key), self.config)
+        self.draws += len(new)
+        table[:, 3] = np.where(table[:, 3] > 0, DRAWN, 0.0)
+        self._rows.assign(0, table)
+        self._n_new = self._n_moved = 0
 
     def redraw(self, poses: dict[int, np.ndarray]) -> OccupancyGrid:
         """A new grid with every keyframe drawn at ``poses`` (keys missing there are left out);
         e.g. the poses aligned to a ground-truth frame for scoring."""
         grid = OccupancyGrid(self.config.grid)
-        for key, scan in self.scans.items():
+        for r in range(len(self._rows)):
+            key = self._key(r)
             if key in poses:
-                _draw(grid, key, poses[key], scan, self.config)
+                _draw(grid, key, poses[key], self._scan_of(key), self.config)
         return grid
 
     def save(self, stem: str | Path, grid: OccupancyGrid | None = None) -> Path:
@@ -123,6 +165,35 @@ class SlamMap:
             raise ValueError("the map is empty: no keyframe was drawn")
         labels = grid.labels(self.config.export)
         return save_map(labels, grid.origin, grid.resolution, stem, self.config.export)
+
+    # --- rows ---------------------------------------------------------------------------------
+
+    def _row(self, key: int) -> int | None:
+        if 0 <= key < self._seq:
+            return int(key)
+        return self._other.get(key)
+
+    def _key(self, row: int) -> int:
+        return int(row) if row < self._seq else self._keys_of[int(row)]
+
+    def _scan_of(self, key: int) -> Callable[[], MergedScan]:
+        if key in self.scans:
+            return self.scans[key]
+        pipe = self._pipeline
+        return lambda: pipe.keyframe_scan(key)
+
+    def _set_state(self, rows: np.ndarray, state: float | None, poses: np.ndarray) -> None:
+        """Give ``rows`` their newest ``poses``; state NEW (a keyframe recorded again), or None: a
+        pose update (NEW stays NEW, a drawn keyframe becomes MOVED)."""
+        lo, hi = int(rows.min()), int(rows.max()) + 1
+        block = self._rows.array(lo, hi)
+        old = block[rows - lo, 3]
+        new = np.full(len(rows), state) if state is not None else np.where(old == NEW, NEW, MOVED)
+        self._n_new += int(np.count_nonzero(new == NEW) - np.count_nonzero(old == NEW))
+        self._n_moved += int(np.count_nonzero(new == MOVED) - np.count_nonzero(old == MOVED))
+        block[rows - lo, :3] = poses
+        block[rows - lo, 3] = new
+        self._rows.assign(lo, block)
 
 
 def _draw(grid: OccupancyGrid, key: int, pose, scan: Callable[[], MergedScan], config: MappingConfig) -> None:

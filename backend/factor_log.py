@@ -1,0 +1,88 @@
+"""The pose graph's factor records: live objects for the factors it holds, one spilled row for every factor.
+
+Every factor :class:`~mmwave_slam.backend.graph.PoseGraph` was given gets a :class:`FactorRecord` (id
+0, 1, ... in order). While the factor is queued, in iSAM2 or queued for removal, its record (with the
+gtsam factor objects) is kept in :attr:`FactorLog.live`; once it is out of the graph for good (removed
+by an update, discarded by a rollback or before its update) only its row in a
+:class:`~mmwave_slam.backend.spill_rows.SpillRows` table remains: kind, keys, measurement and
+covariance (lossless float64). A long run's reduced graph replaces a fused edge per attached keyframe,
+so RAM now grows with the factors the graph holds, not with every factor it ever had.
+:attr:`FactorLog.records` is the old ``records`` list as a read-only sequence: item ``id`` is the live
+record, or one rebuilt from its row (``factor``, ``gaussian``, ``slot`` None, ``active`` False).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from mmwave_slam.backend.row_views import RowSequence
+from mmwave_slam.backend.spill_rows import SpillRows
+
+KINDS = ("prior", "wheel", "icp", "doppler", "loop", "odometry")
+#: row layout: kind index, key i, key j (NaN for a prior), measured (x, y, yaw), covariance (9, row-major), robust
+WIDTH = 16
+
+
+@dataclass(eq=False)
+class FactorRecord:
+    """A factor the graph holds or held: ``kind`` in :data:`KINDS`, keys, measurement (x, y, yaw),
+    covariance in gtsam's tangent (m^2, rad^2), ``slot`` in iSAM2 (None until updated)."""
+
+    id: int
+    kind: str
+    keys: tuple[int, ...]
+    measured: np.ndarray
+    covariance: np.ndarray
+    robust: bool
+    factor: gtsam.NonlinearFactor | None        # None once removed from iSAM2 (memory freed)
+    gaussian: gtsam.NonlinearFactor | None
+    slot: int | None = None
+    active: bool = True
+
+
+def _row(rec: FactorRecord) -> np.ndarray:
+    keys = (float(rec.keys[0]), float(rec.keys[1]) if len(rec.keys) > 1 else np.nan)
+    return np.concatenate([[KINDS.index(rec.kind), *keys], rec.measured, np.ravel(rec.covariance), [rec.robust]])
+
+
+def _record(index: int, row: np.ndarray) -> FactorRecord:
+    keys = (int(row[1]),) if np.isnan(row[2]) else (int(row[1]), int(row[2]))
+    return FactorRecord(index, KINDS[int(row[0])], keys, row[3:6].copy(), row[6:15].reshape(3, 3).copy(),
+                        bool(row[15]), None, None, None, False)
+
+
+class FactorLog:
+    """Factor records by id (see the module doc)."""
+
+    def __init__(self, chunk: int = 4096):
+        self._rows = SpillRows(WIDTH, chunk, prefix="mmwave-factors-")
+        self.live: dict[int, FactorRecord] = {}    # id -> record of a factor still queued / in iSAM2, in id order
+        self.records = RowSequence(self._rows, _record, self.live.get)
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def add(self, kind, keys, measured, covariance, robust, factor, gaussian) -> FactorRecord:
+        """A new record with the next id (live)."""
+        rec = FactorRecord(len(self._rows), kind, keys, np.asarray(measured, dtype=np.float64), covariance,
+                           robust, factor, gaussian)
+        self._rows.append(_row(rec))
+        self.live[rec.id] = rec
+        return rec
+
+    def get(self, factor_id: int) -> FactorRecord | None:
+        """The live record ``factor_id`` (None when it is out of the graph for good or unknown)."""
+        return self.live.get(factor_id)
+
+    def drop(self, rec: FactorRecord) -> None:
+        """The factor is out of the graph for good: forget its objects (its row stays)."""
+        rec.active = False
+        rec.factor = rec.gaussian = None
+        self.live.pop(rec.id, None)
+
+    def close(self) -> None:
+        """Delete the scratch file of the spilled rows."""
+        self._rows.close()
