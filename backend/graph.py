@@ -86,20 +86,20 @@ def _check_covariance(cov, what: str) -> np.ndarray:
 class PoseGraph:
     """gtsam.ISAM2 with factor bookkeeping, per-update timing and a g2o / batch LM exit."""
 
-    def __init__(self, config: GraphConfig | None = None):
+    def __init__(self, config: GraphConfig | None = None, chunk: int = 4096):
         self.config = cfg = config or GraphConfig()
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(cfg.relinearize_threshold)
         params.relinearizeSkip = cfg.relinearize_skip
         params.setFactorization(cfg.factorization.upper())
         self.isam = gtsam.ISAM2(params)
-        self._log = FactorLog()
-        self._update_s = SpillRows(1, prefix="mmwave-updates-")
+        self._log = FactorLog(chunk)                # factor records (rows spill ``chunk`` at a time)
+        self._update_s = SpillRows(1, chunk, prefix="mmwave-updates-")
         self.update_failures: Counter = Counter()   # rolled-back updates by reason (first line of gtsam's error)
         self.failures: list[str] = []               # their messages (the first MAX_FAILURES_KEPT)
         self._params = params
         self._pending: dict[int, np.ndarray] = {}   # queued pose key -> initial guess (x, y, yaw)
-        self._initial = SpillRows(3, prefix="mmwave-initial-")   # initial guess of committed key _keys[i], row i
+        self._initial = SpillRows(3, chunk, prefix="mmwave-initial-")   # initial guess of committed key _keys[i], row i
         self._new_values = gtsam.Values()
         self._new_factors: list[FactorRecord] = []
         self._remove: list[FactorRecord] = []

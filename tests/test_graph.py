@@ -360,3 +360,95 @@ def test_any_exception_in_update_is_rolled_back_and_the_retry_is_consistent(squa
         graph.update()
     assert graph.keys == keys + [n, n + 1] and len(graph.poses()) == n + 2
     np.testing.assert_allclose(relative_pose(graph.poses()[n - 1], graph.poses()[n]), meas[n - 1], atol=1e-3)
+
+
+def _replacing_graph(truth, meas, chunk: int) -> tuple[PoseGraph, list[tuple]]:
+    """The square's odometry plus, per pose, a loop to pose 0 that replaces the previous one (as the
+    reduced graph fuses an edge per attached keyframe): most factors leave the graph again."""
+    graph = PoseGraph(chunk=chunk)
+    cov = np.diag(SIGMAS ** 2)
+    odom = compose_increments(meas)
+    added = []                                    # (id, kind, keys, measured) of every factor
+    graph.add_pose(0, truth[0])
+    added.append((0, "prior", (0,), np.asarray(truth[0], dtype=np.float64)))
+    graph.update()
+    loop = None
+    for k in range(1, 60):
+        graph.add_pose(k, odom[k])
+        added.append((graph.add_between(k - 1, k, meas[k - 1], cov, "wheel"), "wheel", (k - 1, k), meas[k - 1]))
+        if k % 3 == 0:
+            if loop is not None:
+                graph.remove_factor(loop)
+            z = relative_pose(odom[0], odom[k])
+            loop = graph.add_between(0, k, z, np.diag([0.05, 0.05, 0.02]) ** 2, "loop")
+            added.append((loop, "loop", (0, k), z))
+        graph.update()
+    return graph, added
+
+
+def test_factor_records_and_update_times_spill_and_read_back_exactly(square_case):
+    """With 4-row chunks the graph's factor rows, update times and initial guesses live mostly in
+    scratch files: every factor id still reads back (bit for bit), only factors in the graph keep
+    their objects, and the estimate, factors and g2o equal the in-RAM graph's bit for bit."""
+    truth, meas = square_case
+    small, added = _replacing_graph(truth, meas, chunk=4)
+    big, _ = _replacing_graph(truth, meas, chunk=4096)
+    assert small._update_s.ram_base > 0 and small._log._rows.ram_base > 0 and small._initial.ram_base > 0
+    assert len(small.records) == len(added) == len(big.records)
+    for (fid, kind, keys, z), rec, ref in zip(added, small.records, big.records):
+        assert rec.id == fid and rec.kind == kind and rec.keys == keys and np.array_equal(rec.measured, z)
+        assert np.array_equal(rec.covariance, ref.covariance) and rec.robust == ref.robust
+        assert rec.active == ref.active and (rec.factor is None) == (not rec.active)
+    assert small.records[-1] is small._log.live[len(added) - 1]            # a live record is the object
+    assert len(small._log.live) == len(small.factors()) == 1 + 59 + 1      # prior, wheels, the newest loop
+    assert np.array_equal(np.asarray(small.update_seconds).shape, (60,))
+    assert list(small.update_seconds) == np.asarray(small.update_seconds).tolist()
+    assert small.update_seconds[-1] == np.asarray(small.update_seconds)[-1]
+    assert small.timing()["updates"] == 60
+    assert np.array_equal(small.poses(), big.poses()) and small.keys == big.keys == list(range(60))
+    assert [(r.id, r.kind, r.keys) for r in small.factors()] == [(r.id, r.kind, r.keys) for r in big.factors()]
+    first_loop = next(a[0] for a in added if a[1] == "loop")                # replaced long ago
+    with pytest.raises(ValueError, match="no active factor"):
+        small.remove_factor(first_loop)
+    with pytest.raises(ValueError, match="not in the graph"):
+        small.factor_chi2(first_loop)
+
+
+def test_rollback_rebuilds_from_spilled_initial_guesses(square_case, monkeypatch):
+    """A rollback whose linearization point cannot be read falls back to the initial guesses, read
+    from the spilled rows: the rebuilt graph equals the one before the failed update."""
+    truth, meas = square_case
+    graph, _ = _replacing_graph(truth, meas, chunk=4)
+    before, n = graph.poses(), len(graph.keys)
+    graph.add_pose(n, truth[n])
+    degenerate(graph, graph.add_between(n - 1, n, meas[n - 1], np.diag(SIGMAS ** 2), "wheel"))
+    monkeypatch.setattr(type(graph.isam), "getLinearizationPoint", lambda self: (_ for _ in ()).throw(RuntimeError("x")))
+    from mmwave_slam.backend.graph import GraphUpdateError
+
+    with pytest.raises(GraphUpdateError):
+        graph.update()
+    assert graph.keys == list(range(n)) and not graph.has_key(n)
+    assert np.max(np.abs(graph.poses() - before)) < 1e-3
+
+
+def test_keyframe_selector_spills_old_keyframes_and_reads_them_back():
+    """With 2-row chunks the selector keeps only rows: old keyframes come back with the same key,
+    time, odometry pose and path length (bit for bit), the newest is the object offer returned."""
+    rng = np.random.default_rng(3)
+    sel = KeyframeSelector(KeyframeConfig(min_distance=0.2, min_rotation=0.2, max_interval=0.5), chunk=2)
+    admitted, pose, t = [], np.zeros(3), 0.0
+    for _ in range(200):
+        t += float(rng.uniform(0.05, 0.3))
+        pose = pose + rng.normal(0.0, [0.1, 0.1, 0.05])
+        kf = sel.offer(t, pose)
+        if kf is not None:
+            admitted.append((kf.key, kf.t, kf.odom.copy(), kf.travelled))
+            last = kf
+    assert sel._rows.ram_base > 0 and len(sel.keyframes) == len(admitted) > 20
+    assert sel.keyframes[-1] is last and sel.keyframes[len(admitted) - 1] is last
+    for (key, tk, odom, travelled), kf, again in zip(admitted, sel.keyframes, sel.keyframes[:]):
+        assert kf.key == key and kf.t == tk and np.array_equal(kf.odom, odom) and kf.travelled == travelled
+        assert again.key == key and np.array_equal(again.odom, odom)
+    assert sel.keyframes[0].scan is None and sel.keyframes[0].xy is None
+    with pytest.raises(IndexError):
+        sel.keyframes[len(admitted)]

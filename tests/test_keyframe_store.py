@@ -106,3 +106,30 @@ def test_pipeline_keeps_one_copy_of_each_scan_on_disk(tmp_path):
         assert np.array_equal(pipe.backend.loops.keyframe_xy(u.key), seen[u.key])
     assert smap.grid.shape[0] > 0 and smap.draws == len(pipe.updates)
     pipe.close()
+
+
+def test_index_spills_and_finds_every_scan(tmp_path):
+    """With 2-row chunks the store's index (offset, points, time per scan) lives in a scratch file:
+    scans put in order (with gaps) and out of order all come back bit for bit; unknown ones do not."""
+    rng = np.random.default_rng(4)
+    order = [0, 1, 2, 5, 6, 9, 10, 11, 14, 20, 21, 3, 7]        # the last two below earlier ones
+    scans = {k: _scan(rng, int(rng.integers(0, 12)), 0.1 * k) for k in order}
+    store = ScanStore(tmp_path, cache=1, chunk=2)
+    for k in order:
+        store.put(k, scans[k])
+    assert store._rows.ram_base > 0 and len(store) == len(order)
+    assert all(k in store for k in order) and not any(k in store for k in (-1, 4, 8, 12, 19, 22))
+    for k in reversed(order):
+        got = store.get(k)
+        assert got.t == scans[k].t
+        for name in ("points", "origin", "radar", "doppler", "snr", "moving", "synthetic"):
+            a, b = getattr(got, name), getattr(scans[k], name)
+            assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    for k in (4, 13, 22):
+        with pytest.raises(KeyError):
+            store.get(k)
+    with pytest.raises(ValueError, match="already stored"):
+        store.put(5, scans[5])
+    with pytest.raises(ValueError, match="already stored"):
+        store.put(3, scans[3])
+    store.close()

@@ -81,3 +81,45 @@ def test_cramer_minimal_solves_match_lu_and_drop_singular_sets():
     np.testing.assert_allclose(x, np.linalg.solve(am[keep], bm[keep][..., None])[..., 0], rtol=1e-8, atol=1e-8)
     a3, b3 = rng.normal(size=(20, 3, 3)), rng.normal(size=(20, 3))
     np.testing.assert_allclose(_minimal_solves(a3, b3), np.linalg.solve(a3, b3[..., None])[..., 0])
+
+
+def _fed_map(chunk: int, scans: list, poses: dict) -> SlamMap:
+    """A map attached to a stand-in pipeline (scans read through ``keyframe_scan``), fed 30 keyframes
+    with a pose notification every 5, read once half-way, plus a key of its own and a re-added key."""
+    from types import SimpleNamespace
+
+    pipe = SimpleNamespace(on_keyframe=[], on_poses_changed=[], keyframe_scan=lambda k: scans[k])
+    smap = SlamMap(load_mapping_config(), chunk=chunk).attach(pipe)
+    for k in range(30):
+        smap.on_keyframe(SimpleNamespace(key=k, pose=poses[k], keyframe=None))
+        if k % 5 == 4:
+            shift = np.array([0.02, -0.01, 0.004]) * k
+            smap.on_poses_changed({j: poses[j] + shift for j in range(k + 1)} | {77: np.zeros(3)})
+        if k == 15:
+            _ = smap.grid                                  # draw the first 16, the rest stay pending
+    smap.add(100, np.array([1.0, 2.0, 0.3]), scans[3])     # not a pipeline key: its own row
+    smap.add(4, poses[4] + [0.3, 0.0, 0.0], scans[4])      # a drawn key given again: drawn anew
+    smap.on_poses_changed({100: np.array([1.1, 2.0, 0.3])})
+    return smap
+
+
+def test_map_rows_spill_and_draw_the_same_grid():
+    """With 2-row chunks the map's per-keyframe rows (newest pose, state) live mostly in a scratch
+    file; the grid, the poses it draws at and the work counts equal those of the in-RAM map."""
+    rng = np.random.default_rng(8)
+    scans = [_scan(rng) for _ in range(30)]
+    poses = {k: np.array([0.3 * k, 0.05 * k, 0.1 * k]) for k in range(30)}
+    small, big = _fed_map(2, scans, poses), _fed_map(4096, scans, poses)
+    assert small._rows.ram_base > 0 and len(small) == 31 and small.pending == big.pending > 0
+    a, b = small.grid, big.grid
+    assert np.array_equal(a._sum, b._sum) and a.keyframe_ids == b.keyframe_ids
+    assert all(np.array_equal(a.pose(k), b.pose(k)) for k in a.keyframe_ids)
+    assert (small.draws, small.redrawn) == (big.draws, big.redrawn) and small.pending == 0
+    final = {j: poses[j] + np.array([0.02, -0.01, 0.004]) * 29 for j in range(30)}
+    final[4], final[100] = poses[4] + [0.3, 0.0, 0.0], np.array([1.1, 2.0, 0.3])
+    fresh = small.redraw(final)
+    assert sorted(fresh.keyframe_ids) == sorted(a.keyframe_ids)
+    np.testing.assert_allclose(a.pose(4), final[4])
+    np.testing.assert_allclose(a.pose(100), final[100])
+    np.testing.assert_allclose(a.pose(20), final[20])     # pending since the read: drawn at its newest pose
+    assert set(small.scans) == {100, 4}                   # the pipeline's keys keep no per-key reader

@@ -204,3 +204,36 @@ def test_paced_replay_follows_the_data_clock(bag, tmp_path):
     assert (tmp_path / "paced" / "trajectory.tum").read_bytes() == (tmp_path / "fast" / "trajectory.tum").read_bytes()
     with pytest.raises(ConfigError, match="pace"):
         run_log(bag, tmp_path / "bad", progress=False, pace=0.0)
+
+
+REDUCED = (("backend.reduced_graph.full_graph_nodes", "20"), ("backend.reduced_graph.merge_distance", "1.0"),
+           ("backend.reduced_graph.merge_angle", "1.0"), ("backend.reduced_graph.recent_travel", "0"))
+
+
+@pytest.mark.parametrize("overrides", [(), REDUCED],
+                         ids=["full_graph", "reduced_graph"])
+def test_outputs_are_identical_when_every_record_table_spills(bag, run_dir, tmp_path, monkeypatch, overrides):
+    """Every SpillRows table (factor rows, update times, keyframe rows, scan index, map rows, ...)
+    forced to 3-row chunks, i.e. nearly every record read back from a scratch file: the output files
+    are byte-identical to the in-RAM run's (frontend.npz: every array but the timings)."""
+    from mmwave_slam.backend.spill_rows import SpillRows
+
+    ref = run_dir
+    if overrides:
+        ref = tmp_path / "ref"
+        run_log(bag, ref, progress=False, overrides=overrides)
+    init = SpillRows.__init__
+    monkeypatch.setattr(SpillRows, "__init__", lambda self, width, chunk=4096, prefix="mmwave-rows-":
+                        init(self, width, 3, prefix))
+    out = tmp_path / "spilled"
+    m = run_log(bag, out, progress=False, overrides=overrides)
+    if overrides:
+        assert m["graph"]["reduced_graph"]["attached"] > 10 and m["graph"]["nodes"] < m["keyframes"]
+    for name in ("trajectory.tum", "trajectory_scans.tum", "odometry.tum", "icp_odometry.tum", "graph.g2o",
+                 "graph_factors.txt", "map.pgm", "map.yaml"):
+        assert (out / name).read_bytes() == (ref / name).read_bytes(), name
+    a, b = np.load(out / "frontend.npz", allow_pickle=True), np.load(ref / "frontend.npz", allow_pickle=True)
+    assert sorted(a.files) == sorted(b.files)
+    for k in a.files:
+        if k not in ("frame_latency", "info"):
+            assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k

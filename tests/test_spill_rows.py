@@ -63,3 +63,22 @@ def test_cut_or_closed_file_is_a_clear_error():
     t.close()
     with pytest.raises(OSError, match="closed"):
         t.row(0)
+
+
+def test_assign_overwrites_rows_in_ram_and_in_the_file():
+    data = _rows(300, 4, seed=5)
+    t = SpillRows(4, chunk=16)
+    t.extend(data)
+    assert t.ram_base > 0
+    t.row(3)                                          # caches chunk 0: assign must drop it
+    new = _rows(300, 4, seed=6)
+    t.assign(0, new)
+    assert np.array_equal(t.array(), new) and np.array_equal(t.row(3), new[3])
+    t.assign(t.ram_base - 5, data[:10])               # across the file / RAM boundary
+    new[t.ram_base - 5: t.ram_base + 5] = data[:10]
+    assert np.array_equal(t.array(), new)
+    with pytest.raises(IndexError):
+        t.assign(295, data[:10])
+    t.close()
+    with pytest.raises(OSError, match="closed"):
+        t.assign(0, data[:1])
