@@ -53,10 +53,11 @@ class FactorRecord:
         return self.rows.row(self.id)[6:15].reshape(3, 3)
 
 
-def _row(kind: str, keys: tuple[int, ...], measured, covariance, robust: bool) -> np.ndarray:
-    pair = (float(keys[0]), float(keys[1]) if len(keys) > 1 else np.nan)
-    return np.concatenate([[KINDS.index(kind), *pair], np.asarray(measured, dtype=np.float64).reshape(3),
-                           np.ravel(covariance), [robust]])
+def _row(kind: str, keys: tuple[int, ...], measured, covariance, robust: bool) -> tuple[float, ...]:
+    """The row of a factor (a tuple: one conversion when it is written into the table)."""
+    j = keys[1] if len(keys) > 1 else np.nan
+    return (KINDS.index(kind), keys[0], j, *np.reshape(measured, 3).tolist(), *np.reshape(covariance, 9).tolist(),
+            robust)
 
 
 class FactorLog:

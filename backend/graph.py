@@ -25,15 +25,14 @@ new key while it is still queued and every later update fails with "key already 
 Memory: Python objects are kept only for what the graph holds. A factor's record lives while it is
 queued or in iSAM2; one removed for good keeps only a spilled row (backend/factor_log.py;
 :attr:`PoseGraph.records` still gives every id). Update times and the committed poses' initial
-guesses are rows of :class:`~mmwave_slam.backend.spill_rows.SpillRows` tables, the keys an
-``array('q')``; so RAM grows with the poses and factors in the graph, not with the updates or the
+guesses are rows of :class:`~mmwave_slam.backend.spill_rows.SpillRows` tables (the keys stay a
+list: one per pose); so RAM grows with the poses and factors in the graph, not with the updates or the
 factors replaced (the reduced graph fuses an edge per attached keyframe).
 """
 
 from __future__ import annotations
 
 import time
-from array import array
 from collections import Counter
 from pathlib import Path
 
@@ -95,6 +94,7 @@ class PoseGraph:
         self.isam = gtsam.ISAM2(params)
         self._log = FactorLog(chunk)                # factor records (rows spill ``chunk`` at a time)
         self._update_s = SpillRows(1, chunk, prefix="mmwave-updates-")
+        self._update_view = FloatColumn(self._update_s)
         self.update_failures: Counter = Counter()   # rolled-back updates by reason (first line of gtsam's error)
         self.failures: list[str] = []               # their messages (the first MAX_FAILURES_KEPT)
         self._params = params
@@ -103,7 +103,7 @@ class PoseGraph:
         self._new_values = gtsam.Values()
         self._new_factors: list[FactorRecord] = []
         self._remove: list[FactorRecord] = []
-        self._keys = array("q")                     # pose keys in insertion order (committed, then queued)
+        self._keys: list[int] = []                  # pose keys in insertion order (committed, then queued)
         self._estimate: gtsam.Values | None = None
         self._poses: np.ndarray | None = None
         self._latest: np.ndarray | None = None
@@ -220,7 +220,7 @@ class PoseGraph:
     @property
     def keys(self) -> list[int]:
         """Pose keys in insertion order (including queued ones)."""
-        return self._keys.tolist()
+        return list(self._keys)
 
     @property
     def records(self):
@@ -232,7 +232,7 @@ class PoseGraph:
     @property
     def update_seconds(self) -> FloatColumn:
         """Wall time (s) of every :meth:`update`, in order (a read-only sequence; ``np.asarray`` reads it)."""
-        return FloatColumn(self._update_s)
+        return self._update_view
 
     def has_key(self, key: int) -> bool:
         """Whether pose ``key`` is in the graph (committed or queued)."""
@@ -260,7 +260,7 @@ class PoseGraph:
         if self._poses is None:
             values = self.estimate()
             self._poses = np.asarray(gtsam.utilities.extractPose2(values), dtype=np.float64).reshape(-1, 3)
-            if list(values.keys()) != self._keys[: len(self._poses)].tolist():   # keys not 0, 1, ... in order
+            if list(values.keys()) != self._keys[: len(self._poses)]:   # keys not 0, 1, ... in order
                 self._poses = np.array([as_array(values.atPose2(k)) for k in self._keys if values.exists(k)])
         return self._poses.copy()
 

@@ -104,14 +104,16 @@ class SlamMap:
         if not np.isfinite(pose).all():
             raise ValueError(f"keyframe pose must be finite, got {pose.tolist()}")
         row = self._row(key)
-        if row is None:
-            row = len(self._rows)
-            if key == row and not self._other:
-                self._seq += 1
-            else:
-                self._other[key], self._keys_of[row] = row, key
-            self._rows.append((*pose, 0.0))
-        self._set_state(np.array([row]), NEW, pose[None])
+        if row is not None:                     # recorded before: newest pose, drawn (again) when read
+            self._set_state(np.array([row]), NEW, pose[None])
+            return
+        row = len(self._rows)
+        if key == row and not self._other:
+            self._seq += 1
+        else:
+            self._other[key], self._keys_of[row] = row, key
+        self._rows.append((pose[0], pose[1], pose[2], NEW))
+        self._n_new += 1
 
     def on_poses_changed(self, poses: dict[int, np.ndarray]) -> None:
         """Move the keyframes to new poses (unknown keys ignored); when drawn, only those that moved
