@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmwave_slam.backend.kinematics import compose_increments, relative_pose, wrap_angle
+from mmwave_slam.backend.spill_rows import SpillRows
 from mmwave_slam.configs.robot import Strict
 from mmwave_slam.frontend.icp import IcpStep
 from mmwave_slam.frontend.scan import MergedScan
@@ -206,88 +207,126 @@ class FrameRecord:
     latency: dict[str, float]
 
 
-class FrameTable:
-    """The merged frames of a run as growable columns (memory per frame: 8 + 24 + 8 bytes and 4 per
-    stage, instead of a record and a dict): time (s), odometry pose in ``odom`` (NaN row = None),
-    candidate index, and stage wall times (ms, float32; a stage's column is added on first use).
-    Indexing or iterating yields :class:`FrameRecord` copies (``latency`` a fresh dict)."""
+#: stage columns of a :class:`FrameTable` (declared and added on first use together)
+MAX_STAGES = 8
+_T, _ODOM, _CAND, _MS = 0, slice(1, 4), 4, 5     # a frame row: t, odom x/y/yaw, candidate, ms per stage
 
-    def __init__(self, stages: tuple[str, ...] = (), capacity: int = 1024) -> None:
+
+class FrameTable:
+    """The merged frames of a run as float64 rows of a :class:`~mmwave_slam.backend.spill_rows.SpillRows`
+    (8 bytes a value: time s, odometry pose in ``odom`` (NaN row = None), candidate index, stage wall
+    times ms, ``5 + max_stages`` values a frame), so the newest ``chunk`` .. ``2 chunk`` rows are in RAM
+    and the older ones in a scratch file. ``stages`` are the first stage columns; a stage booked that is
+    not among them takes the next free column (ValueError past ``max_stages``). Stage times are added
+    only to frames still in RAM (:meth:`add_ms`: the pipeline books a frame's graph / loop time at most
+    a few candidates after it); :meth:`last_of` searches those first. ``t``, ``odom`` and
+    :meth:`latency_ms` read every row (end of run). Indexing or iterating yields :class:`FrameRecord`
+    copies (``latency`` a fresh dict of the stages booked so far)."""
+
+    def __init__(self, stages: tuple[str, ...] = (), chunk: int = 4096, max_stages: int = MAX_STAGES) -> None:
+        if len(set(stages)) != len(stages) or len(stages) > max_stages:
+            raise ValueError(f"stages must be distinct and at most max_stages={max_stages}, got {stages}")
         self.stages: dict[str, int] = {s: i for i, s in enumerate(stages)}
-        self._n = 0
-        self._t = np.zeros(capacity)
-        self._odom = np.zeros((capacity, 3))
-        self._cand = np.zeros(capacity, dtype=np.int64)
-        self._ms = np.zeros((capacity, len(stages)), dtype=np.float32)
+        self.max_stages = max_stages
+        self._rows = SpillRows(_MS + max_stages, chunk, prefix="mmwave-frames-")
+        self._sorted = True    # candidate column non-decreasing (as the frontend appends): last_of stays in RAM
+        self._last_candidate = 0
 
     @classmethod
-    def of(cls, frames, stages: tuple[str, ...] = ()) -> FrameTable:
-        """A table of ``frames`` (FrameRecords or another table)."""
-        out = cls(stages, max(len(frames), 1))
+    def of(cls, frames, stages: tuple[str, ...] = (), chunk: int | None = None) -> FrameTable:
+        """A table of ``frames`` (FrameRecords or another table); by default all of them in RAM
+        (``chunk`` = their number), so a replay can book graph / loop time to any of them."""
+        out = cls(stages, max(len(frames), 1) if chunk is None else chunk)
         for f in frames:
             out.append(f)
         return out
 
     def __len__(self) -> int:
-        return self._n
+        return len(self._rows)
 
     def append(self, rec: FrameRecord) -> int:
         """Add a frame; its row index."""
-        if self._n == len(self._t):
-            grow = len(self._t)
-            self._t, self._cand = np.concatenate([self._t, np.zeros(grow)]), np.concatenate([self._cand, np.zeros(grow, np.int64)])
-            self._odom = np.concatenate([self._odom, np.zeros((grow, 3))])
-            self._ms = np.concatenate([self._ms, np.zeros((grow, self._ms.shape[1]), np.float32)])
-        i = self._n
-        self._n += 1
-        self._t[i], self._cand[i] = rec.t, rec.candidate
-        self._odom[i] = rec.odom if rec.odom is not None else np.nan
-        self._ms[i] = 0.0
+        row = [rec.t, *(rec.odom if rec.odom is not None else (np.nan,) * 3), rec.candidate] + [0.0] * self.max_stages
         for stage, ms in rec.latency.items():
-            self.add_ms(i, stage, ms)
-        return i
+            row[_MS + self._column(stage)] += ms
+        if len(self._rows) and rec.candidate < self._last_candidate:
+            self._sorted = False
+        self._last_candidate = rec.candidate
+        return self._rows.append(row)
 
     def add_ms(self, row: int, stage: str, ms: float) -> None:
-        """Add ``ms`` (wall ms) to ``stage`` of frame ``row``."""
-        col = self.stages.get(stage)
-        if col is None:
-            col = self.stages[stage] = len(self.stages)
-            self._ms = np.concatenate([self._ms, np.zeros((len(self._ms), 1), np.float32)], axis=1)
-        self._ms[row, col] += ms
+        """Add ``ms`` (wall ms) to ``stage`` of frame ``row`` (a frame still in RAM: ValueError once it
+        went to the scratch file)."""
+        rows = self._rows
+        n = len(rows)
+        if not -n <= row < n:
+            raise IndexError(f"frame row {row} of {n}")
+        row %= n
+        if row < rows.ram_base:
+            raise ValueError(f"frame row {row} is already on disk (rows < {rows.ram_base}); stage times can "
+                             f"only be added to the newest {rows.chunk} .. {2 * rows.chunk} frames")
+        rows.recent()[row - rows.ram_base, _MS + self._column(stage)] += ms
 
     def last_of(self, candidate: int) -> int | None:
-        """Row of the last frame that went into ``candidate``, or None."""
-        rows = np.flatnonzero(self._cand[: self._n] == candidate)
-        return int(rows[-1]) if rows.size else None
+        """Row of the last frame that went into ``candidate``, or None (the rows in RAM only, unless
+        ``candidate`` is older than them)."""
+        rows = self._rows
+        recent = rows.recent()
+        hit = np.flatnonzero(recent[:, _CAND] == candidate)
+        if hit.size:
+            return rows.ram_base + int(hit[-1])
+        if self._sorted and (len(recent) == 0 or candidate > recent[0, _CAND]):
+            return None
+        for c in range(rows.ram_base // rows.chunk - 1, -1, -1):
+            hit = np.flatnonzero(rows.chunk_rows(c)[:, _CAND] == candidate)
+            if hit.size:
+                return c * rows.chunk + int(hit[-1])
+        return None
 
     @property
     def t(self) -> np.ndarray:
-        return self._t[: self._n]
+        return self._rows.array()[:, _T]
 
     @property
     def odom(self) -> np.ndarray:
         """(N, 3) odometry poses, NaN rows where there was none."""
-        return self._odom[: self._n]
+        return self._rows.array()[:, _ODOM]
 
     def latency_ms(self, stage: str) -> np.ndarray:
-        """Wall ms of ``stage`` per frame (float64; zeros for a stage never booked)."""
+        """Wall ms of ``stage`` per frame (zeros for a stage never booked)."""
         col = self.stages.get(stage)
-        return self._ms[: self._n, col].astype(np.float64) if col is not None else np.zeros(self._n)
+        return self._rows.array()[:, _MS + col] if col is not None else np.zeros(len(self))
 
     def nbytes(self) -> int:
-        return self._t.nbytes + self._odom.nbytes + self._cand.nbytes + self._ms.nbytes
+        """Bytes in RAM (the scratch file's rows are not)."""
+        return self._rows.nbytes
 
-    def _record(self, i: int) -> FrameRecord:
-        odom = None if np.isnan(self._odom[i, 0]) else self._odom[i].copy()
-        return FrameRecord(float(self._t[i]), odom, int(self._cand[i]),
-                           {s: float(self._ms[i, c]) for s, c in self.stages.items()})
+    def close(self) -> None:
+        """Delete the scratch file (the spilled frames are gone afterwards)."""
+        self._rows.close()
+
+    def _column(self, stage: str) -> int:
+        col = self.stages.get(stage)
+        if col is None:
+            if len(self.stages) == self.max_stages:
+                raise ValueError(f"frame table has no free stage column for {stage!r} "
+                                 f"(max_stages={self.max_stages}: {list(self.stages)})")
+            col = self.stages[stage] = len(self.stages)
+        return col
+
+    def _record(self, r: np.ndarray) -> FrameRecord:
+        odom = None if np.isnan(r[1]) else r[_ODOM].copy()
+        return FrameRecord(float(r[_T]), odom, int(r[_CAND]), {s: float(r[_MS + c]) for s, c in self.stages.items()})
 
     def __getitem__(self, index):
         if isinstance(index, slice):
-            return [self._record(i) for i in range(*index.indices(self._n))]
-        if not -self._n <= index < self._n:
-            raise IndexError(index)
-        return self._record(index % self._n)
+            return [self._record(self._rows.row(i)) for i in range(*index.indices(len(self)))]
+        return self._record(self._rows.row(index))
 
     def __iter__(self):
-        return (self._record(i) for i in range(self._n))
+        rows = self._rows
+        for c in range(rows.ram_base // rows.chunk):
+            for r in rows.chunk_rows(c):
+                yield self._record(r)
+        for r in rows.recent().copy():
+            yield self._record(r)

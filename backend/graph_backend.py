@@ -158,7 +158,6 @@ class GraphBackend:
         self.reduced = ReducedGraph(self.online, rg) if rg.enabled and rg.full_graph_nodes == 0 else None
         self._keyframe_xy: Callable[[int], np.ndarray] | None = None
         self.switch_refused = ""   # why the full graph could not be handed over (kept full), if so
-        self.keyframe_candidates: list[int] = []
         self._since: list[Candidate] = []
 
     @property
@@ -201,7 +200,6 @@ class GraphBackend:
             mid = time.perf_counter()
             loops = self.reduced.search(node)
         end = time.perf_counter()
-        self.keyframe_candidates.append(cand.index)
         return KeyframeUpdate(kf.key, cand.index, cand.t, self.latest(), kf, icp, loops,
                               (mid - start) * 1e3, (end - mid) * 1e3, len(self.graph.update_seconds),
                               len(self.graph.keys))

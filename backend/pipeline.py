@@ -19,6 +19,7 @@ runs, in keyframe order; the frontend never reads the graph). A keyframe's updat
 from __future__ import annotations
 
 import time
+from array import array
 from collections import Counter, deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -103,7 +104,7 @@ class SlamPipeline:
         self._pending: deque[tuple[Future, Candidate]] = deque()   # on the worker, oldest first
         self._worker_since_redraw = 0   # the worker's copy of _since_redraw (it alone touches it)
         self.store = ScanStore(cache=config.pipeline.scan_cache)
-        self._keyframe_candidate: dict[int, int] = {}               # keyframe key -> candidate index
+        self._keyframe_candidate = array("q")     # keyframe key (0, 1, ...) -> candidate index (-1: none)
         self.backend.set_scan_source(lambda key: planar_xy(self.keyframe_scan(key)))
 
     # --- feeding -----------------------------------------------------------------------------
@@ -167,7 +168,16 @@ class SlamPipeline:
 
     def keyframe_scan(self, key: int):
         """The scan (MergedScan, base_link) of keyframe ``key`` (KeyError for an unknown key)."""
-        return self.candidate_scan(self._keyframe_candidate[key])
+        index = self._candidate_of(key)
+        if index is None:
+            raise KeyError(key)
+        return self.candidate_scan(index)
+
+    def _candidate_of(self, key: int) -> int | None:
+        """The candidate index keyframe ``key`` came from, or None for an unknown key."""
+        m = self._keyframe_candidate
+        index = m[key] if 0 <= key < len(m) else -1
+        return index if index >= 0 else None
 
     def replay(self, candidates: list[Candidate], frames: list) -> list[KeyframeUpdate]:
         """Feed candidates computed by an earlier run (``reoptimize``) instead of events; ``frames``
@@ -239,7 +249,10 @@ class SlamPipeline:
             if item is None:
                 cand.scan = None
                 continue
-            self._keyframe_candidate[item.keyframe.key] = cand.index
+            key, m = item.keyframe.key, self._keyframe_candidate
+            if key >= len(m):
+                m.extend([-1] * (key + 1 - len(m)))
+            m[key] = cand.index
             lag = self.lag
             if lag == 0:
                 try:
@@ -314,7 +327,7 @@ class SlamPipeline:
 
     def _release(self, key: int, kf: Keyframe) -> None:
         """Drop the in-memory scan of a delivered keyframe (and its candidate): the store has it."""
-        index = self._keyframe_candidate.get(key)
+        index = self._candidate_of(key)
         if index is None or index not in self.store:
             return
         kf.scan, kf.xy = None, None

@@ -1,16 +1,19 @@
-"""Per-candidate and per-keyframe records of a run, old ones kept as compact numpy rows.
+"""Per-candidate and per-keyframe records of a run, old ones kept as float64 rows on disk.
 
 The pipeline keeps every :class:`~mmwave_slam.backend.candidates.Candidate` (``frontend.npz``, the ICP
 odometry trajectory) and every :class:`~mmwave_slam.backend.graph_backend.KeyframeUpdate` (the run's
 outputs and reports) to the end, but the online pipeline reads only the newest few again. A
 :class:`CandidateLog` / :class:`UpdateLog` is a list-like sequence of them: the newest ``keep`` stay the
-objects they were; an older one becomes one row of float64 columns that grow by chunks (Python objects
-with small numpy arrays cost ~1.5 kB a candidate and its ICP step, a row 424 bytes; an update ~0.6 kB,
-a row 112 bytes). Reading an old item builds an equal object again (the same numbers, bit for bit): a
-Candidate without its scan (a candidate whose scan is still in memory is never compacted), an update
-whose ``keyframe`` carries key, time, odometry pose and path length (no scan) and whose ``icp`` is the
-step its candidate carried (a step composed over several candidates is kept as the object), ``loops``
-the same LoopRecord objects. Mutating a rebuilt object does not change the log.
+objects they were; an older one becomes one row of float64 columns in a
+:class:`~mmwave_slam.backend.spill_rows.SpillRows` (the newest ``chunk`` .. ``2 chunk`` rows in RAM,
+older ones in a scratch file; Python objects with small numpy arrays cost ~1.5 kB a candidate and its
+ICP step, a row 424 bytes; an update ~0.6 kB, a row 400 bytes). An ICP step's failure reason is a small
+integer code in the row (the distinct reasons are few). Reading an old item builds an equal object again
+(the same numbers, bit for bit): a Candidate without its scan (a candidate whose scan is still in memory
+is never compacted), an update whose ``keyframe`` carries key, time, odometry pose and path length (no
+scan), whose ``icp`` is the step its candidate carried or, for a step composed over several candidates,
+the update's own step from its row, and whose ``loops`` are the same LoopRecord objects (kept in a dict
+by row, only for updates that have any). Mutating a rebuilt object does not change the log.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import numpy as np
 
 from mmwave_slam.backend.candidates import Candidate
 from mmwave_slam.backend.keyframes import Keyframe
+from mmwave_slam.backend.spill_rows import SpillRows
 from mmwave_slam.frontend.icp import IcpStep
 
 T = TypeVar("T")
@@ -30,9 +34,11 @@ DEFAULT_KEEP = 64   # newest items kept as objects: > pipeline.keyframe_lag + th
 _STEP = tuple((f"icp_{n}", w) for n, w in (
     ("t0", 1), ("t1", 1), ("ok", 1), ("delta", 3), ("covariance", 9), ("wheel_delta", 3), ("fused", 3),
     ("fused_covariance", 9), ("n_points", 1), ("n_correspondences", 1), ("inlier_ratio", 1), ("mahalanobis2", 1)))
-_CAND = (("t", 1), ("odom", 3), ("has_step", 1), ("wheel_delta", 3), ("wheel_covariance", 9), ("has_icp", 1)) + _STEP
+_CAND = (("t", 1), ("odom", 3), ("has_step", 1), ("wheel_delta", 3), ("wheel_covariance", 9), ("has_icp", 1),
+         ("icp_reason", 1)) + _STEP
+# own: 0 = the update's step is its candidate's, 1 = it is None, 2 = its own step (the icp_ columns)
 _UPD = (("key", 1), ("candidate", 1), ("t", 1), ("pose", 3), ("odom", 3), ("travelled", 1), ("graph_ms", 1),
-        ("loop_ms", 1), ("graph_updates", 1), ("graph_nodes", 1))
+        ("loop_ms", 1), ("graph_updates", 1), ("graph_nodes", 1), ("own", 1), ("icp_reason", 1)) + _STEP
 
 
 def _layout(spec) -> dict[str, slice]:
@@ -51,15 +57,21 @@ class _Log(Generic[T]):
     def __init__(self, keep: int = DEFAULT_KEEP, chunk: int = 1024):
         if keep < 1 or chunk < 1:
             raise ValueError(f"keep and chunk must be >= 1, got {keep}, {chunk}")
-        self.keep, self._chunk = keep, chunk
+        self.keep = keep
         self._cols = _layout(self.SPEC)
-        self._data = np.zeros((0, sum(w for _, w in self.SPEC)))
-        self._n_rows = 0
+        self._rows = SpillRows(sum(w for _, w in self.SPEC), chunk, prefix="mmwave-records-")
+        self._reason_code: dict[str, int] = {"": 0}     # ICP step reason -> code in the rows
+        self._reasons: list[str] = [""]                 # code -> reason
         self._objects: deque[T] = deque()
         self._lock = threading.Lock()   # the graph worker reads while the frame path appends
 
+    @property
+    def _n_rows(self) -> int:
+        """Items compacted into rows."""
+        return len(self._rows)
+
     def __len__(self) -> int:
-        return self._n_rows + len(self._objects)
+        return len(self._rows) + len(self._objects)
 
     def __bool__(self) -> bool:
         return len(self) > 0
@@ -80,7 +92,8 @@ class _Log(Generic[T]):
             index %= n
             if index >= self._n_rows:
                 return self._objects[index - self._n_rows]
-            row = {k: self._data[index, s] for k, s in self._cols.items()}
+            r = self._rows.row(index)
+        row = {k: r[s] for k, s in self._cols.items()}
         return self._build(index, row)
 
     def __iter__(self) -> Iterator[T]:
@@ -98,14 +111,31 @@ class _Log(Generic[T]):
 
     @property
     def nbytes(self) -> int:
-        """Bytes of the compacted rows' array (its capacity)."""
-        return self._data.nbytes
+        """Bytes of the compacted rows held in RAM (the scratch file's are not)."""
+        return self._rows.nbytes
+
+    def close(self) -> None:
+        """Delete the scratch file (the compacted items on disk are gone afterwards)."""
+        self._rows.close()
 
     def _put(self, row: np.ndarray) -> None:
-        if self._n_rows == len(self._data):
-            self._data = np.concatenate([self._data, np.zeros((self._chunk, self._data.shape[1]))])
-        self._data[self._n_rows] = row
-        self._n_rows += 1
+        self._rows.append(row)
+
+    def _code(self, reason: str) -> int:
+        """The row code of an ICP step reason (a new reason gets the next code)."""
+        code = self._reason_code.get(reason)
+        if code is None:
+            code = self._reason_code[reason] = len(self._reasons)
+            self._reasons.append(reason)
+        return code
+
+    def _step(self, r: dict[str, np.ndarray]) -> IcpStep:
+        """The ICP step of a row's ``icp_`` columns."""
+        s = {k[4:]: v for k, v in r.items() if k.startswith("icp_")}
+        return IcpStep(float(s["t0"][0]), float(s["t1"][0]), bool(s["ok"][0]), self._reasons[int(s["reason"][0])],
+                       s["delta"].copy(), s["covariance"].reshape(3, 3).copy(), s["wheel_delta"].copy(),
+                       s["fused"].copy(), s["fused_covariance"].reshape(3, 3).copy(), int(s["n_points"][0]),
+                       int(s["n_correspondences"][0]), float(s["inlier_ratio"][0]), float(s["mahalanobis2"][0]))
 
     # per kind: whether an object may be compacted, its row, and the object of a row
     def _compactable(self, item: T) -> bool:
@@ -131,10 +161,6 @@ class CandidateLog(_Log[Candidate]):
 
     SPEC = _CAND
 
-    def __init__(self, keep: int = DEFAULT_KEEP, chunk: int = 1024):
-        super().__init__(keep, chunk)
-        self._reasons: list[str] = []     # ICP step reason per compacted row ("" without a step)
-
     @classmethod
     def of(cls, candidates, keep: int = DEFAULT_KEEP) -> "CandidateLog":
         out = cls(keep)
@@ -147,19 +173,12 @@ class CandidateLog(_Log[Candidate]):
 
     def _row(self, c: Candidate) -> np.ndarray:
         has = c.wheel_delta is not None
-        self._reasons.append(c.icp.reason if c.icp is not None else "")
         return np.array([c.t, *np.ravel(c.odom), float(has), *(np.ravel(c.wheel_delta) if has else np.zeros(3)),
                          *(np.ravel(c.wheel_covariance) if has else np.zeros(9)), float(c.icp is not None),
-                         *_step_row(c.icp)], dtype=np.float64)
+                         self._code(c.icp.reason if c.icp is not None else ""), *_step_row(c.icp)], dtype=np.float64)
 
     def _build(self, index: int, r: dict[str, np.ndarray]) -> Candidate:
-        step = None
-        if r["has_icp"][0]:
-            s = {k[4:]: v for k, v in r.items() if k.startswith("icp_")}
-            step = IcpStep(float(s["t0"][0]), float(s["t1"][0]), bool(s["ok"][0]), self._reasons[index],
-                           s["delta"].copy(), s["covariance"].reshape(3, 3).copy(), s["wheel_delta"].copy(),
-                           s["fused"].copy(), s["fused_covariance"].reshape(3, 3).copy(), int(s["n_points"][0]),
-                           int(s["n_correspondences"][0]), float(s["inlier_ratio"][0]), float(s["mahalanobis2"][0]))
+        step = self._step(r) if r["has_icp"][0] else None
         has = bool(r["has_step"][0])
         return Candidate(index, float(r["t"][0]), r["odom"].copy(), None,
                          r["wheel_delta"].copy() if has else None,
@@ -176,7 +195,6 @@ class UpdateLog(_Log):  # of KeyframeUpdate (not imported: graph_backend is the 
         super().__init__(keep, chunk)
         self._candidate_icp = candidate_icp
         self._loops: dict[int, list] = {}          # row -> the update's LoopRecords (only when any)
-        self._own_icp: dict[int, IcpStep | None] = {}   # row -> a step that is not its candidate's
         self._is_own: deque[bool] = deque()          # per object: its step is not its candidate's
 
     def append(self, u) -> None:
@@ -188,11 +206,12 @@ class UpdateLog(_Log):  # of KeyframeUpdate (not imported: graph_backend is the 
         row = self._n_rows
         if u.loops:
             self._loops[row] = u.loops
-        if self._is_own.popleft():
-            self._own_icp[row] = u.icp
+        own = (2 if u.icp is not None else 1) if self._is_own.popleft() else 0
+        step = u.icp if own == 2 else None
         kf = u.keyframe
         return np.array([u.key, u.candidate, u.t, *np.ravel(u.pose), *np.ravel(kf.odom), kf.travelled, u.graph_ms,
-                         u.loop_ms, u.graph_updates, u.graph_nodes], dtype=np.float64)
+                         u.loop_ms, u.graph_updates, u.graph_nodes, own, self._code(step.reason if step else ""),
+                         *_step_row(step)], dtype=np.float64)
 
     def _build(self, index: int, r: dict[str, np.ndarray]):
         from mmwave_slam.backend.graph_backend import KeyframeUpdate
@@ -200,7 +219,8 @@ class UpdateLog(_Log):  # of KeyframeUpdate (not imported: graph_backend is the 
         key, cand, t = int(r["key"][0]), int(r["candidate"][0]), float(r["t"][0])
         kf = Keyframe(key, t, r["odom"].copy(), None, float(r["travelled"][0]))
         kf.xy = None    # type: ignore[assignment]  (released, as on the delivered object)
-        icp = self._own_icp[index] if index in self._own_icp else self._candidate_icp(cand)
+        own = int(r["own"][0])
+        icp = self._candidate_icp(cand) if own == 0 else self._step(r) if own == 2 else None
         return KeyframeUpdate(key, cand, t, r["pose"].copy(), kf, icp, self._loops.get(index, []),
                               float(r["graph_ms"][0]), float(r["loop_ms"][0]), int(r["graph_updates"][0]),
                               int(r["graph_nodes"][0]))

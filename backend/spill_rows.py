@@ -5,8 +5,10 @@ outputs need a pose per scan, the factor list, the timings), but the online pipe
 changes the newest ones. :class:`SpillRows` holds the newest ``chunk`` to ``2 chunk`` rows in RAM
 (rows at index ``>= ram_base`` can still be changed) and writes each older full chunk of ``chunk``
 rows to a temporary file (8 bytes a value, lossless: a value read back is the float written). RAM per
-table is then bounded by ``2 chunk x width x 8`` bytes whatever the run's length. Reading a spilled
-row loads its chunk (one chunk cached: end-of-run readers go in order).
+table is then bounded by ``2 chunk x width x 8`` bytes whatever the run's length (allocated on the
+first row). Reading a spilled row loads its chunk (one chunk cached: end-of-run readers go in order).
+A caller that keeps its newest rows in its own form (e.g. Python lists for scalar reads) can write
+full chunks straight to the file instead (:meth:`spill_chunk`) and use the table as its archive.
 
 Integers (keys, indices, counts) are exact as float64 up to 2**53. Not thread-safe: a caller shared
 by two threads takes its own lock.
@@ -26,7 +28,7 @@ class SpillRows:
         if width < 1 or chunk < 1:
             raise ValueError(f"width and chunk must be >= 1, got {width}, {chunk}")
         self.width, self.chunk, self._prefix = int(width), int(chunk), prefix
-        self._ram = np.zeros((2 * self.chunk, self.width))
+        self._ram = np.zeros((0, self.width))   # 2 chunk rows once the first row comes
         self._n_ram = 0                   # rows in RAM, from index ``ram_base``
         self.ram_base = 0                 # rows in the file
         self._file = None
@@ -48,7 +50,7 @@ class SpillRows:
     def append(self, row) -> int:
         """Add one row (``width`` values); its index."""
         if self._n_ram == len(self._ram):
-            self._spill()
+            self._make_room()
         self._ram[self._n_ram] = row
         self._n_ram += 1
         return len(self) - 1
@@ -59,11 +61,22 @@ class SpillRows:
         i = 0
         while i < len(rows):
             if self._n_ram == len(self._ram):
-                self._spill()
+                self._make_room()
             n = min(len(rows) - i, len(self._ram) - self._n_ram)
             self._ram[self._n_ram: self._n_ram + n] = rows[i: i + n]
             self._n_ram += n
             i += n
+
+    def spill_chunk(self, rows) -> None:
+        """Write one full chunk (a (chunk, width) array-like) straight to the scratch file as the next
+        rows; only while no row is in RAM (a caller keeping its own newest rows, see the module doc)."""
+        rows = np.asarray(rows, dtype=np.float64)
+        if rows.shape != (self.chunk, self.width):
+            raise ValueError(f"spill_chunk needs ({self.chunk}, {self.width}) rows, got {rows.shape}")
+        if self._n_ram:
+            raise ValueError(f"spill_chunk with {self._n_ram} rows in RAM: they would come after it")
+        self._write(rows)
+        self.ram_base += self.chunk
 
     def row(self, index: int) -> np.ndarray:
         """Row ``index`` (negative counts from the end) as a fresh array."""
@@ -123,12 +136,23 @@ class SpillRows:
             self._file = None
         self._cached = None
 
-    def _spill(self) -> None:
-        """Write the older half of the RAM buffer (one chunk) to the file."""
+    def _make_room(self) -> None:
+        """Allocate the RAM buffer (first row) or spill its older half."""
+        if len(self._ram) == 0:
+            self._ram = np.zeros((2 * self.chunk, self.width))
+        else:
+            self._spill()
+
+    def _write(self, rows: np.ndarray) -> None:
+        """Write ``chunk`` rows to the file at row ``ram_base``."""
         if self._file is None:
             self._file = tempfile.TemporaryFile(prefix=self._prefix)
         self._file.seek(self.ram_base * self.width * 8)
-        self._file.write(np.ascontiguousarray(self._ram[: self.chunk]).tobytes())
+        self._file.write(np.ascontiguousarray(rows, dtype=np.float64).tobytes())
+
+    def _spill(self) -> None:
+        """Write the older half of the RAM buffer (one chunk) to the file."""
+        self._write(self._ram[: self.chunk])
         self._ram[: self._n_ram - self.chunk] = self._ram[self.chunk: self._n_ram]
         self._n_ram -= self.chunk
         self.ram_base += self.chunk

@@ -4,17 +4,20 @@
 outputs query every merged frame's time at the end), so it keeps every message: time (s), wheel rates
 (left, right rad/s) and the integrated pose at it (x, y m, yaw rad, ``odom``). The newest ``keep`` to
 ``2 keep`` messages stay in Python lists (the frame path's queries are recent: scalar access, no numpy);
-the older ones go to the file in chunks of ``keep`` rows of six float64 (48 bytes a message, lossless:
-a value read back is the float written), and only each chunk's first time stays in RAM. Reading an old
-message loads its chunk (one chunk cached: the end-of-run queries come in time order).
+the older ones go to a :class:`~mmwave_slam.backend.spill_rows.SpillRows` file in chunks of ``keep``
+rows of six float64 (48 bytes a message, lossless: a value read back is the float written;
+``SpillRows.spill_chunk``, so the table holds no RAM copy of them), and only each chunk's first time
+stays in RAM. Reading an old message loads its chunk (one chunk cached, as Python floats: the
+end-of-run queries come in time order).
 """
 
 from __future__ import annotations
 
-import tempfile
 from bisect import bisect_right
 
 import numpy as np
+
+from mmwave_slam.backend.spill_rows import SpillRows
 
 ROW = 6   # t, w_left, w_right, x, y, yaw (float64 each)
 
@@ -29,13 +32,17 @@ class WheelHistory:
         self.t: list[float] = []                        # recent messages, from index ``base``
         self.w: list[tuple[float, float]] = []
         self.p: list[tuple[float, float, float]] = []
-        self.base = 0                                   # messages spilled to the file
+        self.spilled = SpillRows(ROW, keep, prefix="mmwave-wheels-")   # messages 0 .. base - 1
         self._chunk_t0: list[float] = []                # first time of each spilled chunk
-        self._file = None
         self._cached: tuple[int, tuple[np.ndarray, list[list[float]]]] | None = None
 
     def __len__(self) -> int:
         return self.base + len(self.t)
+
+    @property
+    def base(self) -> int:
+        """Messages spilled to the file (the index of ``t[0]``)."""
+        return self.spilled.ram_base
 
     @property
     def first_t(self) -> float:
@@ -44,7 +51,7 @@ class WheelHistory:
     @property
     def spilled_bytes(self) -> int:
         """Bytes in the scratch file."""
-        return self.base * ROW * 8
+        return self.spilled.spilled_bytes
 
     def append(self, t: float, w: tuple[float, float], p: tuple[float, float, float]) -> None:
         """Add message (time s, rates rad/s, pose at it); spills the oldest ``keep`` once ``2 keep`` are held."""
@@ -85,31 +92,23 @@ class WheelHistory:
         return [self.time(k) for k in range(i0, i1)]
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        """Delete the scratch file (the spilled messages are gone afterwards)."""
+        self.spilled.close()
+        self._cached = None
 
     # --- internals ---------------------------------------------------------------------------
 
     def _spill(self) -> None:
         n = self.keep
         rows = np.column_stack([np.array(self.t[:n]), np.array(self.w[:n]), np.array(self.p[:n])])
-        if self._file is None:
-            self._file = tempfile.TemporaryFile(prefix="mmwave-wheels-")
-        self._file.seek(self.base * ROW * 8)
-        self._file.write(np.ascontiguousarray(rows, dtype=np.float64).tobytes())
+        self.spilled.spill_chunk(rows)
         self._chunk_t0.append(self.t[0])
         del self.t[:n], self.w[:n], self.p[:n]
-        self.base += n
 
     def _chunk(self, c: int) -> tuple[np.ndarray, list[list[float]]]:
         """Spilled chunk ``c``: its times (array) and rows (lists of Python floats)."""
         if self._cached is None or self._cached[0] != c:
-            self._file.seek(c * self.keep * ROW * 8)
-            raw = self._file.read(self.keep * ROW * 8)
-            if len(raw) != self.keep * ROW * 8:
-                raise OSError(f"wheel history chunk {c} is cut ({len(raw)} bytes)")
-            a = np.frombuffer(raw, dtype=np.float64).reshape(self.keep, ROW)
+            a = self.spilled.chunk_rows(c)
             self._cached = (c, (a[:, 0].copy(), a.tolist()))
         return self._cached[1]
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from array import array
 import resource
 import sys
 import time
@@ -147,15 +148,16 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
     pipe = SlamPipeline(rob, cfg, np.random.default_rng(cfg.pipeline.seed))
     smap = SlamMap(cfg.mapping).attach(pipe)
     graph = pipe.backend.graph
-    upd_index: list[int] = []      # len(graph.update_seconds) after each keyframe's work (exact at any lag)
-    nodes: list[int] = []          # graph nodes after each keyframe (= keyframes without the reduced graph)
+    # flat typed arrays (8 bytes an entry), so the measuring tool is not what grows
+    upd_index = array("q")         # len(graph.update_seconds) after each keyframe's work (exact at any lag)
+    nodes = array("q")             # graph nodes after each keyframe (= keyframes without the reduced graph)
     pipe.on_keyframe.append(lambda u: (upd_index.append(u.graph_updates), nodes.append(u.graph_nodes)))
     dur = facts["duration_s"]
     edges = {"quarter": np.linspace(0.0, dur, quarters + 1)[1:],
              "window": np.append(np.arange(window_s, dur - 1e-9, window_s), dur)}
     marks = {k: [] for k in edges}           # (rss, peak) at each edge crossing
     rss_start = _rss_mib()
-    gt = []
+    gt = array("d")                # ground truth t, x, y, yaw per pose event
     probes: list[dict] = []
     todo = sorted(float(t) for t in probe_at)
     wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -168,7 +170,7 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
             while len(marks[k]) < len(e) and ev.t >= e[len(marks[k])]:
                 marks[k].append((_rss_mib(), _peak_mib()))
         if isinstance(ev, GroundTruthPose):
-            gt.append((ev.t, ev.x, ev.y, ev.yaw))
+            gt.extend((ev.t, ev.x, ev.y, ev.yaw))
         pipe.process(ev)
     final = pipe.finish()
     while todo:
@@ -185,7 +187,7 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
     graph_ms = np.array([u.graph_ms for u in pipe.updates])
     loop_ms = np.array([u.loop_ms for u in pipe.updates])
     loop_t = np.array([u.t for u in pipe.updates for r in u.loops if r.reason == "accepted"])
-    err_final, err_online, err_t = _ate_errors(pipe, final, gt)
+    err_final, err_online, err_t = _ate_errors(pipe, final, np.array(gt).reshape(-1, 4))
     rows = {}
     for k, e in edges.items():
         lo = np.concatenate([[0.0], e[:-1]])
@@ -220,13 +222,13 @@ def _probe(t: float, pipe, smap: SlamMap) -> dict:
             "nodes": len(pipe.backend.graph.keys), "probe_cpu_s": time.process_time() - cpu, "mib": mib}
 
 
-def _ate_errors(pipe, final: dict, gt: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _ate_errors(pipe, final: dict, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per-keyframe translation error (m) of the final and the online poses after one SE(2)
-    alignment each, and the keyframe times (s); empty when there is no ground truth."""
+    alignment each, and the keyframe times (s); empty when there is no ground truth (``g``: (N, 4)
+    rows t, x, y, yaw)."""
     keys = [u for u in pipe.updates if u.key in final]
-    if len(keys) < 2 or len(gt) < 2:
+    if len(keys) < 2 or len(g) < 2:
         return np.zeros(0), np.zeros(0), np.zeros(0)
-    g = np.array(gt)
     t = np.array([u.t for u in keys])
     out = []
     for poses in (np.array([final[u.key] for u in keys]), np.array([u.pose for u in keys])):

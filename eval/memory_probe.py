@@ -83,7 +83,7 @@ def pipeline_owners(pipe, smap=None) -> tuple[dict[str, object], list[object]]:
         "candidates (Candidate, IcpStep)": fe.candidates,
         "frame table": fe.frames,
         "keyframe selector": be.selector,
-        "keyframe -> candidate maps": [pipe._keyframe_candidate, be.keyframe_candidates],
+        "keyframe -> candidate maps": pipe._keyframe_candidate,
         "wheel odometry history": fe.odometry,
         "wheel calibration": fe.calibration,
         "place descriptors": be.loops.places,

@@ -53,6 +53,8 @@ def test_candidates_round_trip():
     for c in cands:
         log.append(c)
     assert len(log) == 300 and log._n_rows == 295 and log.nbytes < 300 * 60 * 8
+    assert log._rows.ram_base >= 295 - 2 * 16 and log._rows.spilled_bytes > 0     # most rows on disk
+    assert log._reasons == ["", "few_points"]                                     # reasons as codes
     for a, b in zip(cands, log):
         _same(a, b)
     assert log[-1] is cands[-1] and log.recent(299) is cands[-1] and log.recent(3) is None
@@ -78,17 +80,31 @@ def test_a_candidate_with_its_scan_is_not_compacted():
 def test_updates_round_trip_with_shared_and_own_steps():
     rng = np.random.default_rng(3)
     cands = _candidates(80, rng)
-    ulog = UpdateLog(lambda i: cands[i].icp, keep=4)   # delivered while its candidate is an object (as in the pipeline)
+    ulog = UpdateLog(lambda i: cands[i].icp, keep=4, chunk=5)   # delivered while its candidate is an object (as in the pipeline)
     ups = []
     for k in range(40):
         ci = 2 * k
-        own = _step(rng, k) if k % 5 == 0 else cands[ci].icp      # a step composed over candidates, or the candidate's
+        # a step composed over candidates, none (a span with a candidate without ICP), or the candidate's
+        own = _step(rng, k) if k % 5 == 0 else None if k % 9 == 4 else cands[ci].icp
         kf = Keyframe(k, cands[ci].t, cands[ci].odom, None, 0.1 * k)
         kf.xy = None
         u = KeyframeUpdate(k, ci, cands[ci].t, rng.normal(size=3), kf, own, ["loop"] if k % 4 == 0 else [],
                            float(rng.random()), float(rng.random()), 3 * k, k + 1)
         ulog.append(u)
         ups.append(u)
-    assert ulog._n_rows == 36 and len(ulog._own_icp) == 8          # 8 of the compacted keyframes had their own step
+    own = ulog._rows.array()[:, ulog._cols["own"]]
+    assert ulog._n_rows == 36 and (own == 2).sum() == 8      # 8 of the compacted keyframes had their own step
+    assert (own == 1).sum() == 4 and ulog._rows.ram_base >= 36 - 2 * 5              # 4 had none; rows on disk
     for a, b in zip(ups, ulog):
         _same(a, b)
+    assert ulog[3].loops == [] and ulog[4].loops == ["loop"]
+
+
+def test_closed_log_says_so():
+    rng = np.random.default_rng(4)
+    log = CandidateLog(keep=2, chunk=4)
+    for c in _candidates(30, rng):
+        log.append(c)
+    log.close()
+    with pytest.raises(OSError, match="closed"):
+        log[0]

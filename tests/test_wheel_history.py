@@ -27,6 +27,7 @@ def _pair(hold: str, keep: int, n: int = 2000, seed: int = 3):
 def test_spilled_history_answers_bit_for_bit(hold):
     t, (small, full), rng = _pair(hold, keep=37)
     assert small.history.base >= 2000 - 2 * 37 and len(small.history.t) < 2 * 37    # nearly all on disk
+    assert small.history.spilled.nbytes == 0             # the table keeps no RAM copy of the lists' rows
     assert full.history.base == 0 and len(small) == len(full) == 2000
     assert small.t_start == full.t_start and small.t_end == full.t_end
     queries = np.concatenate([rng.uniform(t[0], t[-1] + 0.05, 300), t[::97], [t[0], t[-1], t[36], t[37], t[74]]])
@@ -51,3 +52,18 @@ def test_history_index_and_rows():
     assert h.rates(4) == (4.5, -4.0) and h.pose(2) == (2.0, 4.0, -1.0) and h.time(0) == 0.0 == h.first_t
     with pytest.raises(ValueError):
         WheelHistory(keep=0)
+
+
+def test_history_chunks_are_spill_rows_chunks():
+    h = WheelHistory(keep=4)
+    rows = [(0.5 * k, (k + 0.25, -2.0 * k), (k / 3, 1e-9 * k, -k / 7)) for k in range(23)]
+    for t, w, p in rows:
+        h.append(t, w, p)
+    assert h.base == 16 == len(h.spilled) and h.spilled_bytes == 16 * 48 and len(h.t) == 7
+    np.testing.assert_array_equal(h.spilled.array(), [[t, *w, *p] for t, w, p in rows[:16]])
+    for k in (15, 2, 9, 0, 22, 16):                      # any order: chunks re-read
+        assert h.time(k) == rows[k][0] and h.rates(k) == rows[k][1] and h.pose(k) == rows[k][2]
+    h.close()
+    with pytest.raises(OSError, match="closed"):
+        h.pose(3)
+    assert h.pose(20) == rows[20][2]                     # the newest are still in RAM
