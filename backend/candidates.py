@@ -223,7 +223,7 @@ class FrameTable:
     :meth:`latency_ms` read every row (end of run). Indexing or iterating yields :class:`FrameRecord`
     copies (``latency`` a fresh dict of the stages booked so far)."""
 
-    def __init__(self, stages: tuple[str, ...] = (), chunk: int = 4096, max_stages: int = MAX_STAGES) -> None:
+    def __init__(self, stages: tuple[str, ...] = (), chunk: int = 1024, max_stages: int = MAX_STAGES) -> None:
         if len(set(stages)) != len(stages) or len(stages) > max_stages:
             raise ValueError(f"stages must be distinct and at most max_stages={max_stages}, got {stages}")
         self.stages: dict[str, int] = {s: i for i, s in enumerate(stages)}

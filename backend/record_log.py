@@ -54,7 +54,7 @@ class _Log(Generic[T]):
 
     SPEC: tuple = ()
 
-    def __init__(self, keep: int = DEFAULT_KEEP, chunk: int = 1024):
+    def __init__(self, keep: int = DEFAULT_KEEP, chunk: int = 256):
         if keep < 1 or chunk < 1:
             raise ValueError(f"keep and chunk must be >= 1, got {keep}, {chunk}")
         self.keep = keep
@@ -191,7 +191,7 @@ class UpdateLog(_Log):  # of KeyframeUpdate (not imported: graph_backend is the 
 
     SPEC = _UPD
 
-    def __init__(self, candidate_icp: Callable[[int], IcpStep | None], keep: int = DEFAULT_KEEP, chunk: int = 1024):
+    def __init__(self, candidate_icp: Callable[[int], IcpStep | None], keep: int = DEFAULT_KEEP, chunk: int = 256):
         super().__init__(keep, chunk)
         self._candidate_icp = candidate_icp
         self._loops: dict[int, list] = {}          # row -> the update's LoopRecords (only when any)
