@@ -9,6 +9,10 @@ Odometry comes from :class:`~mmwave_slam.io.events.WheelSpeeds` (robots with enc
 :class:`~mmwave_slam.io.events.OdometryPose` (log replay robots, e.g. CARMEN) through
 :class:`PoseOdometry`, which offers the same interface. Increments are (dx m, dy m, dyaw rad) in the
 frame of the earlier pose; covariances 3 x 3 in that frame.
+
+Every merged frame's record (time, odometry pose, candidate, stage wall times) is a row of a
+:class:`FrameTable`, whose older rows live in a scratch file (bounded RAM; the run's outputs read them
+all at the end).
 """
 
 from __future__ import annotations
