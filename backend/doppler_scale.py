@@ -35,7 +35,7 @@ from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import DopplerConfig
 from mmwave_slam.frontend.doppler import (DopplerFit, _design_row, doppler_gates, ego_design, robust_linear_fit,
                                           scan_directions)
-from mmwave_slam.frontend.doppler_fit import _solve_rows
+from mmwave_slam.frontend.small_linalg import solve_rows
 from mmwave_slam.frontend.scan import MergedScan
 from mmwave_slam.jit import kernel
 
@@ -131,8 +131,8 @@ def _corrected_solve(dirs, use, ratio, radar, levers, doppler, lateral, yaw_rate
         for j in range(m):
             b[j] = b[j] - a[j, 1] * yaw_rate
             a1[j, 0] = a[j, 0]
-        return _solve_rows(a1, b, np.ones(m, dtype=np.bool_))
-    return _solve_rows(a, b, np.ones(m, dtype=np.bool_))
+        return solve_rows(a1, b, np.ones(m, dtype=np.bool_))
+    return solve_rows(a, b, np.ones(m, dtype=np.bool_))
 
 
 class ElevationPrior:

@@ -32,7 +32,7 @@ from mmwave_slam.configs.robot import Robot
 from mmwave_slam.frontend.config import DopplerConfig
 from mmwave_slam.frontend.scan import MergedScan
 from mmwave_slam.frontend.doppler_fit import (DopplerFit, _minimal_solves, _refuse, _robust_fit,  # noqa: F401
-                                              _settings, _spread, normal_solve, robust_linear_fit)
+                                              _settings, normal_solve, robust_linear_fit)
 from mmwave_slam.io.events import DOPPLER, RadarFrame
 from mmwave_slam.jit import kernel
 

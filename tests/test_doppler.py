@@ -209,14 +209,14 @@ def test_sim_people_flagged_walls_kept() -> None:
 def test_closed_form_spread_and_normal_solve_match_svd_and_lstsq():
     """The 2 x 2 closed-form spread equals the SVD's smallest singular value / sqrt(N); the normal
     equations equal lstsq on full-rank systems and fall back to it on singular ones."""
-    from mmwave_slam.frontend.doppler import normal_solve, _spread
+    from mmwave_slam.frontend.small_linalg import normal_solve, spread
     rng = np.random.default_rng(5)
     for p in (2, 3):
         for _ in range(50):
             a = rng.normal(size=(int(rng.integers(p + 1, 60)), p)) * rng.uniform(0.01, 3.0, p)
             b = rng.normal(size=len(a))
             svd = np.linalg.svd(a, compute_uv=False)[-1] / np.sqrt(len(a))
-            assert _spread(a.T @ a, len(a)) == pytest.approx(svd, rel=1e-9, abs=1e-12)
+            assert spread(a.T @ a, len(a)) == pytest.approx(svd, rel=1e-9, abs=1e-12)
             np.testing.assert_allclose(normal_solve(a, b), np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-9, atol=1e-12)
     singular = np.ones((5, 2))
     np.testing.assert_allclose(normal_solve(singular, np.arange(5.0)), np.linalg.lstsq(singular, np.arange(5.0), rcond=None)[0])
@@ -343,19 +343,19 @@ def test_kernel_linear_algebra_matches_numpy_for_three_unknowns_and_singular_sys
     """The compiled fit has no LAPACK: 3 x 3 Gram matrices go through Jacobi rotations. Their smallest
     eigenvalue, inverse and the normal solve equal numpy's; rank-deficient systems give lstsq's
     minimum-norm solution (p = 1, 2, 3)."""
-    from mmwave_slam.frontend.doppler_fit import _inverse, _sym_eig
+    from mmwave_slam.frontend.small_linalg import inverse, spread, sym_eig
     rng = np.random.default_rng(8)
     for _ in range(50):
         a = rng.normal(size=(int(rng.integers(4, 40)), 3)) * rng.uniform(0.05, 3.0, 3)
         gram = a.T @ a
-        w, v = _sym_eig(gram)
+        w, v = sym_eig(gram)
         np.testing.assert_allclose(np.sort(w), np.linalg.eigvalsh(gram), rtol=1e-11, atol=1e-13 * w.max())
         np.testing.assert_allclose(v @ np.diag(w) @ v.T, gram, rtol=0, atol=1e-12 * w.max())
-        np.testing.assert_allclose(_inverse(gram), np.linalg.inv(gram), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(inverse(gram), np.linalg.inv(gram), rtol=1e-9, atol=1e-12)
     for cols in ([[1.0, 2.0, 3.0]], [[1.0, 2.0], [2.0, 4.0]], [[0.0]], [[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]]):
         basis = np.array(cols, dtype=float)                      # rows span < p dimensions
         a = rng.normal(size=(12, len(basis))) @ basis
         b = rng.normal(size=12)
         x = dp.normal_solve(a, b)
         np.testing.assert_allclose(x, np.linalg.lstsq(a, b, rcond=None)[0], rtol=1e-9, atol=1e-12)
-        assert dp._spread(a.T @ a, len(a)) < 1e-6
+        assert spread(a.T @ a, len(a)) < 1e-6
