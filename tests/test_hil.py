@@ -80,7 +80,8 @@ def test_live_records_exactly_what_the_sensors_sent(tmp_path):
     assert len(hil.sent_wheels) == len(hil.run.of_type(WheelSpeeds))
     # a virtual bus only delivers to buses already open: ticks before the runner's bus opened are gone
     sent = [(w, e) for w, e in hil.sent_wheels if w > wheels[0].t - 0.005]
-    assert len(sent) >= len(hil.sent_wheels) - 10  # the runner was up within 0.2 s
+    # the runner was up within 1 s (50 ticks); on an idle host it takes < 0.2 s, with both cores busy ~0.4 s
+    assert len(sent) >= len(hil.sent_wheels) - 50
     assert len(sent) - 1 <= len(wheels) <= len(sent)
     for (wall, want), got in zip(sent, wheels):
         assert abs(got.t - wall) < 0.05
