@@ -228,6 +228,13 @@ class GraphBackend:
         poses = dict(zip(self.graph.keys, self.graph.poses()))
         return poses if values is None else {k: as_array(values.atPose2(k)) for k in poses}
 
+    def keyframe_poses(self, keys: list[int]) -> np.ndarray:
+        """(K, 3) current iSAM2 poses (map) of keyframes ``keys`` (updated ones), read one by one (no full estimate)."""
+        if self.reduced is None:
+            return np.array([self.graph.pose(k) for k in keys]).reshape(-1, 3)
+        places = [self.reduced.place_of(k) for k in keys]
+        return np.array([compose(self.graph.pose(n), off) for n, off in places]).reshape(-1, 3)
+
     def latest(self) -> np.ndarray:
         """The newest keyframe's pose (map) after the last update."""
         return self.graph.latest if self.reduced is None else self.reduced.latest()

@@ -105,6 +105,11 @@ class SlamPipeline:
         self.store = ScanStore(cache=config.pipeline.scan_cache)
         self._keyframe_candidate: dict[int, int] = {}               # keyframe key -> candidate index
         self.backend.set_scan_source(lambda key: planar_xy(self.keyframe_scan(key)))
+        icp = config.frontend.icp
+        #: keyframes from a backend estimate to its use by the ICP's local map (None: not fed back)
+        self.map_delay = max(icp.replace_delay, self.lag) if icp.replace_map else None
+        self._recent_keyframes: deque[tuple[int, float]] = deque()  # (key, t) of keyframes the local map may hold
+        self._estimates: dict[int, tuple[list[float], np.ndarray]] = {}  # key -> (times, poses) right after it
 
     # --- feeding -----------------------------------------------------------------------------
 
@@ -240,23 +245,72 @@ class SlamPipeline:
                 cand.scan = None
                 continue
             self._keyframe_candidate[item.keyframe.key] = cand.index
-            lag = self.lag
+            lag, near = self.lag, self._map_keyframes(item.keyframe.key, cand.t)
             if lag == 0:
                 try:
                     upd = self.backend.update(item, cand)
                 except Exception as exc:  # noqa: BLE001
                     self._error("backend", f"candidate {cand.index}", exc)
                     continue
+                self._keep_estimate(upd.key, self._estimate(near))
                 self._book(self._frame_of(cand), {"graph": upd.graph_ms, "loop": upd.loop_ms})
                 out += self._apply(upd)
+                self._feed_map(item.keyframe.key, cand)
                 continue
             start = time.perf_counter()
             out += self._join(keep=lag - 1)     # the fixed point: keyframe n - lag is in the graph
+            graph_ms = (time.perf_counter() - start) * 1e3
+            self._feed_map(item.keyframe.key, cand)
+            start = time.perf_counter()
             if self._worker is None:
                 self._worker = ThreadPoolExecutor(1, thread_name_prefix="slam-keyframe")
-            self._pending.append((self._worker.submit(self._work, item, cand, lag > 1), cand))
-            self._book(self._frame_of(cand), {"graph": (time.perf_counter() - start) * 1e3})
+            self._pending.append((self._worker.submit(self._work, item, cand, lag > 1, near), cand))
+            self._book(self._frame_of(cand), {"graph": graph_ms + (time.perf_counter() - start) * 1e3})
         return out
+
+    def _map_keyframes(self, key: int, t: float) -> list[tuple[int, float]] | None:
+        """(key, t) of the keyframes (this one included) whose scans the ICP's local map still holds,
+        when the map is fed back (``frontend.icp.replace_map``), else None. Frame path."""
+        if self.map_delay is None:
+            return None
+        recent, times = self._recent_keyframes, self.frontend.icp.local_map.times
+        recent.append((key, t))
+        while recent and (not times or recent[0][1] < times[0]):
+            recent.popleft()
+        return list(recent)
+
+    def _estimate(self, near: list[tuple[int, float]] | None) -> tuple[list[float], np.ndarray] | None:
+        """(times, poses (K, 3) map) of the keyframes ``near`` from the backend's current estimate (None
+        when it cannot be read): run right after a keyframe's update by the thread that ran it."""
+        if not near:
+            return None
+        try:
+            return [t for _, t in near], self.backend.keyframe_poses([k for k, _ in near])
+        except Exception:  # noqa: BLE001 - e.g. a key lost with a failed update: no feedback this time
+            return None
+
+    def _keep_estimate(self, key: int, est) -> None:
+        """Frame path: hold the estimate made right after keyframe ``key``'s update until its use."""
+        if est is not None:
+            self._estimates[key] = est
+
+    def _feed_map(self, key: int, cand: Candidate) -> None:
+        """Keyframe ``key`` was added (its candidate registered): re-place the ICP's local map at the
+        estimate right after keyframe ``key - map_delay`` (docs/frontend.md "Why the ICP over-rotates
+        turns"); the same point of the candidate stream inline and on the worker (delay >= lag)."""
+        if self.map_delay is None:
+            return
+        est = self._estimates.pop(key - self.map_delay, None)
+        for old in [k for k in self._estimates if k < key - self.map_delay]:
+            del self._estimates[old]
+        if est is None:
+            return
+        start = time.perf_counter()
+        try:
+            self.frontend.counts["icp_map_rebuilds"] += int(self.frontend.icp.replace_map(*est))
+        except Exception as exc:  # noqa: BLE001 - keep the map as it is
+            self._error("frontend", "local map", exc)
+        self._book(self._frame_of(cand), {"icp": (time.perf_counter() - start) * 1e3})
 
     def _join(self, keep: int = 0) -> list[KeyframeUpdate]:
         """Wait for the oldest keyframes on the worker until ``keep`` remain; deliver their updates."""
@@ -264,22 +318,24 @@ class SlamPipeline:
         while len(self._pending) > keep:
             future, cand = self._pending.popleft()
             try:
-                upd, poses = future.result()
+                upd, poses, est = future.result()
             except Exception as exc:  # noqa: BLE001 - same accounting as the synchronous path
                 self._error("backend", f"candidate {cand.index}", exc)
                 continue
+            self._keep_estimate(upd.key, est)
             out += self._apply(upd, poses)
         return out
 
-    def _work(self, item: KeyframeInput, cand: Candidate, snapshot: bool):
+    def _work(self, item: KeyframeInput, cand: Candidate, snapshot: bool, near=None):
         """Worker thread: the keyframe's update and, when later keyframes may already be running at
         its join (lag > 1) and its delivery will notify ``on_poses_changed`` (:meth:`_redraw_due`,
         counted here in the same keyframe order as on delivery), the poses right after it (what the
         synchronous run would notify). None otherwise: a snapshot costs a full iSAM2 estimate."""
         upd = self.backend.update(item, cand)
+        est = self._estimate(near)
         due = self._redraw_due(upd, self._worker_since_redraw + 1)
         self._worker_since_redraw = 0 if due else self._worker_since_redraw + 1
-        return upd, (self.backend.poses() if snapshot and due else None)
+        return upd, (self.backend.poses() if snapshot and due else None), est
 
     def _redraw_due(self, upd: KeyframeUpdate, since: int) -> bool:
         """Whether delivering ``upd`` notifies the pose listeners (a loop accepted, or ``since``

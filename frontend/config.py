@@ -55,6 +55,11 @@ class IcpConfig(Strict):
     gate_chi2: float = Field(16.27, gt=0, description="Mahalanobis^2 gate vs wheels / Doppler (chi2 3 dof)")
     gate_floor: tuple[float, float, float] = Field((0.05, 0.05, 0.02), description="m, m, rad sigma floors")
     fuse_with_wheels: bool = Field(True, description="place scans in the map at the ICP+wheel fused pose")
+    replace_map: bool = Field(False, description="SLAM pipeline: re-place the local map's scans at the "
+                              "backend's optimized keyframe poses (docs/frontend.md 'Why the ICP over-rotates turns')")
+    replace_delay: int = Field(3, ge=0, description="keyframes from a backend estimate to its use; the pipeline "
+                               "uses max(this, pipeline.keyframe_lag), so inline and worker runs agree up to it")
+    replace_min_shift: float = Field(0.005, ge=0, description="m, rebuild the map only when a scan's points move more")
 
 
 class DopplerConfig(Strict):

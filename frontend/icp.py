@@ -21,11 +21,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from kiss_icp.mapping import VoxelHashMap
 from kiss_icp.registration import Registration
 from kiss_icp.voxelization import voxel_down_sample
 
 from mmwave_slam.frontend.config import IcpConfig
+from mmwave_slam.frontend.local_map import LocalMap
 from mmwave_slam.frontend.geometry import pose_to_matrix4, relative_pose, se2_pose, wrap_angle, wrap_angle_scalar
 from mmwave_slam.frontend.planar_grid import PlanarGrid, nearest_into
 from mmwave_slam.frontend.scan import MergedScan
@@ -215,7 +215,7 @@ class IcpOdometry:
         self.config = config
         self.pose = np.zeros(3)
         self.t: float | None = None
-        self.local_map = VoxelHashMap(config.voxel_size, config.max_range, config.max_points_per_voxel)
+        self.local_map = LocalMap(config.voxel_size, config.max_range, config.max_points_per_voxel)
         self.registration = Registration(config.max_iterations, config.convergence, max_num_threads=1)
         self.counts = {r: 0 for r in ("accepted", *REASONS)}
         warm_kernels()
@@ -236,7 +236,7 @@ class IcpOdometry:
         cfg = self.config
         source = self._planar(scan)
         if self.t is None:
-            self.local_map.update(source, pose_to_matrix4(self.pose))
+            self.local_map.update(source, self.pose, scan.t)
             self.t = scan.t
             return None
         wheel_delta = np.asarray(wheel_delta, dtype=np.float64)
@@ -248,7 +248,7 @@ class IcpOdometry:
             reason = "too_few_points"
         else:
             aligned = se2_pose(self.registration.align_points_to_map(
-                source, self.local_map, pose_to_matrix4(guess), cfg.max_correspondence, cfg.kernel))
+                source, self.local_map.voxels, pose_to_matrix4(guess), cfg.max_correspondence, cfg.kernel))
             delta, cov, n_corr, ratio = self._measure(source, aligned)
             if n_corr < cfg.min_correspondences or ratio < cfg.min_inlier_ratio:
                 reason = "poor_overlap"
@@ -272,9 +272,16 @@ class IcpOdometry:
                        len(source), n_corr, ratio, m2)
         self.pose = (compose(self.pose, fused if (cfg.fuse_with_wheels or not ok) else delta) if map_pose is None
                      else np.asarray(map_pose, dtype=np.float64).copy())
-        self.local_map.update(source, pose_to_matrix4(self.pose))
+        self.local_map.update(source, self.pose, scan.t)
         self.t = scan.t
         return step
+
+    def replace_map(self, times, poses) -> bool:
+        """Re-place the local map's scans after better poses (K, 3; any one frame, e.g. the backend's
+        optimized keyframes) of the scans at ``times`` (K,; s): :meth:`LocalMap.replace` with
+        ``replace_min_shift``. The current pose and the scans after the newest matched one stay.
+        Returns whether the map was rebuilt."""
+        return self.local_map.replace(times, poses, self.config.replace_min_shift)
 
     def _measure(self, source: np.ndarray, aligned: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, float]:
         """Refine the kiss-icp pose ``aligned`` by point-to-line Gauss-Newton on the local map; return

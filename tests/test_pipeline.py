@@ -181,6 +181,34 @@ def test_keyframe_worker_gives_the_same_outputs_as_the_synchronous_run(tmp_path)
     assert metrics[0]["loops"]["searches"] > 0 and metrics[0]["latency_ms"]["loop"]["max_ms"] > 0
 
 
+def test_local_map_fed_back_from_the_backend_is_the_same_inline_and_on_the_worker(tmp_path):
+    """``frontend.icp.replace_map``: the ICP's local map re-placed at the backend's keyframe poses
+    ``replace_delay`` (3) keyframes later gives the same outputs inline (lag 0) and on the worker (lag 3),
+    and the map is rebuilt (after the loop closures) without errors; it changes the run."""
+    from mmwave_slam.eval.run import run_log
+    from mmwave_slam.io.bags import write_bag
+    from mmwave_slam.sim.simulator import simulate
+    from mmwave_slam.sim.world import load_world
+
+    robot, world = load_robot("thesis_3radar"), load_world("thesis_corridor")
+    sim = simulate(world, robot, 40.0, seed=1)
+    bag = tmp_path / "corr40.mcap"
+    write_bag(bag, sim.events, robot, {"world": world.name, "seed": 1, "duration_s": 40.0})
+    metrics = {}
+    for name, lag, replace in (("off", 0, False), ("inline", 0, True), ("thread", 3, True)):
+        cfg = load_slam_config()
+        icp = cfg.frontend.icp.model_copy(update={"replace_map": replace})
+        cfg = dataclasses.replace(cfg, frontend=cfg.frontend.model_copy(update={"icp": icp}),
+                                  pipeline=cfg.pipeline.model_copy(update={"keyframe_lag": lag, "keyframe_worker": "thread"}))
+        metrics[name] = run_log(bag, tmp_path / name, config=cfg, progress=False)
+    assert metrics["inline"]["icp"]["map_rebuilds"] == metrics["thread"]["icp"]["map_rebuilds"] > 0
+    assert "map_rebuilds" not in metrics["off"]["icp"]
+    assert not metrics["inline"]["errors"] and not metrics["thread"]["errors"]
+    for name in ("trajectory.tum", "graph.g2o", "icp_odometry.tum"):
+        assert (tmp_path / "thread" / name).read_bytes() == (tmp_path / "inline" / name).read_bytes(), name
+    assert (tmp_path / "off" / "icp_odometry.tum").read_bytes() != (tmp_path / "inline" / "icp_odometry.tum").read_bytes()
+
+
 def test_keyframe_worker_auto_is_inline_for_a_replay_and_threaded_when_live() -> None:
     """``keyframe_worker: auto`` (the default): a replay as fast as possible runs the keyframe work on
     the frame path (lag 0), a live pipeline on the worker (the configured lag); "thread" / "inline" force it."""
