@@ -283,6 +283,16 @@ frontend:
     # pose is kept (better on the thesis corridor; with false, corridor aliasing let a 3.2 m-wrong
     # scan-context loop through: tests/test_loop_closure.py); the lidar profile uses false.
     fuse_with_wheels: true
+    # Re-place the local map's scans at the backend's optimized keyframe poses (frontend/local_map.py,
+    # backend/pipeline.py; docs/frontend.md "Why the ICP over-rotates turns"): the poses right after
+    # keyframe n - replace_delay are applied when keyframe n is added (the pipeline uses at least
+    # pipeline.keyframe_lag, so inline and worker runs agree). A rebuild keeps only the newest
+    # replace_scans scans and happens when one moves by > replace_min_shift (m). Measured, 200 s corridor
+    # seeds 1-5, keyframe ATE mean 0.0455 -> 0.0529 m (delay 3): off for the radar.
+    replace_map: false
+    replace_delay: 3
+    replace_scans: 100
+    replace_min_shift: 0.005
   doppler:
     # Doppler ego-velocity and moving-point rejection (frontend/doppler.py; docs/frontend.md
     # "Doppler ego-velocity"). Model: a static point's radial velocity is v_r = -(d . v_sensor),

@@ -215,6 +215,17 @@ frontend:
     # "Known limits"): ATE true -> false corridor 200 s 0.060 -> 0.066 m, lab_room 30 s 0.022 -> 0.032,
     # lab_room 60 s 0.103 -> 0.090, Intel 200 s (slam_lidar.yaml) 0.140 -> 0.081 m.
     fuse_with_wheels: false
+    # Re-place the local map's scans at the backend's optimized keyframe poses (frontend/local_map.py,
+    # backend/pipeline.py; docs/frontend.md "Why the ICP over-rotates turns"): the poses right after
+    # keyframe n - replace_delay are applied when keyframe n is added (the pipeline uses at least
+    # pipeline.keyframe_lag, so inline and worker runs agree). A rebuild keeps only the newest
+    # replace_scans scans and happens when one moves by > replace_min_shift (m). Measured, 200 s corridor
+    # seeds 1-5, keyframe ATE mean 0.0455 -> 0.0529 m (delay 3): off for the radar; LIDAR: Intel
+    # 400 / 600 / 900 s 0.130 / 0.108 / 0.091 -> 0.093 / 0.077 / 0.075 m, same CPU (docs/frontend.md).
+    replace_map: true
+    replace_delay: 3
+    replace_scans: 100
+    replace_min_shift: 0.005
   doppler:
     # Doppler ego-velocity and moving-point rejection (frontend/doppler.py; docs/frontend.md
     # "Doppler ego-velocity"). Model: a static point's radial velocity is v_r = -(d . v_sensor),

@@ -59,6 +59,7 @@ class IcpConfig(Strict):
                               "backend's optimized keyframe poses (docs/frontend.md 'Why the ICP over-rotates turns')")
     replace_delay: int = Field(3, ge=0, description="keyframes from a backend estimate to its use; the pipeline "
                                "uses max(this, pipeline.keyframe_lag), so inline and worker runs agree up to it")
+    replace_scans: int = Field(100, ge=1, description="newest scans kept for a re-placement (a rebuilt map holds only these)")
     replace_min_shift: float = Field(0.005, ge=0, description="m, rebuild the map only when a scan's points move more")
 
 

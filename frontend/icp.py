@@ -215,7 +215,8 @@ class IcpOdometry:
         self.config = config
         self.pose = np.zeros(3)
         self.t: float | None = None
-        self.local_map = LocalMap(config.voxel_size, config.max_range, config.max_points_per_voxel)
+        self.local_map = LocalMap(config.voxel_size, config.max_range, config.max_points_per_voxel,
+                                  remember=config.replace_scans if config.replace_map else 0)
         self.registration = Registration(config.max_iterations, config.convergence, max_num_threads=1)
         self.counts = {r: 0 for r in ("accepted", *REASONS)}
         warm_kernels()

@@ -30,12 +30,14 @@ def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 class LocalMap:
     """Voxel hash map of the recent scans plus the scans themselves (see the module docstring).
 
-    A scan is forgotten once a later scan's pose is farther than 2 x ``max_range`` from it: all of
-    its points (within ``max_range`` of its own pose) were then removed from the map.
+    A scan is forgotten once a later scan's pose is farther than 2 x ``max_range`` from it (all of
+    its points, within ``max_range`` of its own pose, were then removed from the map) or when more than
+    ``remember`` newer scans are kept; a rebuild holds only the kept scans' points. ``remember`` 0: no
+    scan is kept (the plain voxel map; :meth:`replace` then has nothing to move).
     """
 
-    def __init__(self, voxel_size: float, max_range: float, max_points_per_voxel: int):
-        self.max_range = float(max_range)
+    def __init__(self, voxel_size: float, max_range: float, max_points_per_voxel: int, remember: int = 100):
+        self.max_range, self.remember = float(max_range), int(remember)
         self.voxels = VoxelHashMap(voxel_size, max_range, max_points_per_voxel)
         self.times: list[float] = []
         self.scans: list[np.ndarray] = []       # (M, 3) base_link points, z = 0
@@ -55,11 +57,14 @@ class LocalMap:
         none left."""
         pose = np.asarray(pose, dtype=np.float64).copy()
         self.voxels.update(points, pose_to_matrix4(pose))
+        if not self.remember:
+            return
         self.times.append(float(t))
         self.scans.append(points)
         self.poses.append(pose)
         xy = np.array(self.poses)
         keep = np.hypot(xy[:, 0] - pose[0], xy[:, 1] - pose[1]) <= 2.0 * self.max_range
+        keep[:-self.remember] = False
         if not keep.all():
             idx = np.flatnonzero(keep).tolist()
             self.times = [self.times[i] for i in idx]

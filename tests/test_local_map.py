@@ -75,3 +75,18 @@ def test_far_scans_are_forgotten():
     for i, points in enumerate(_scans(6, rng)):
         m.update(points, [1.0 * i, 0.0, 0.0], float(i))
     assert m.times == [1.0, 2.0, 3.0, 4.0, 5.0]                   # scan 0 is 5 m > 2 x 2 m away
+    few = LocalMap(0.1, 6.0, 20, remember=2)
+    for i, points in enumerate(_scans(4, rng)):
+        few.update(points, [0.1 * i, 0.0, 0.0], float(i))
+    assert few.times == [2.0, 3.0]                                # the newest 2
+
+
+def test_a_map_that_does_not_remember_is_the_plain_voxel_map():
+    rng = np.random.default_rng(6)
+    scans = _scans(3, rng)
+    poses = np.array([[0, 0, 0], [0.4, 0, 0.1], [0.8, 0.1, 0.2]], float)
+    plain = LocalMap(0.1, 6.0, 20, remember=0)
+    for i, (points, pose) in enumerate(zip(scans, poses)):
+        plain.update(points, pose, float(i))
+    assert plain.times == [] and not plain.replace([0.0], poses[:1] + 1.0)
+    np.testing.assert_array_equal(_cloud(plain), _cloud(_built(scans, poses)))

@@ -98,6 +98,18 @@ def test_nodes_stop_growing_after_the_first_lap(three_laps):
     assert red.outcomes["node"] + red.outcomes["attached"] == 3 * LAP + 1
 
 
+def test_keyframe_poses_read_one_by_one_equal_the_full_estimate(three_laps):
+    """GraphBackend.keyframe_poses (the ICP local map's feed, backend/pipeline.py) on the reduced graph:
+    a keyframe's node pose composed with its offset, as in poses()."""
+    backend = three_laps[0]
+    poses = backend.poses()
+    keys = [0, 5, len(poses) // 2, len(poses) - 1]
+    np.testing.assert_allclose(backend.keyframe_poses(keys), np.array([poses[k] for k in keys]), atol=1e-9)
+    full = _backend(False)
+    _drive(full, _laps(1)[0][:20])
+    np.testing.assert_allclose(full.keyframe_poses([3, 19]), np.array([full.poses()[k] for k in (3, 19)]), atol=1e-9)
+
+
 def test_attached_keyframes_have_true_poses(three_laps):
     backend, _, truth = three_laps
     poses = backend.poses()
