@@ -12,7 +12,10 @@ the event stream - when the L-th keyframe after it is added, or at ``finish``/``
 runs, in keyframe order; the frontend never reads the graph). A keyframe's update is then delivered
 (returned by ``process``, given to listeners) at that join instead of on its own frame. Listeners
 (``on_keyframe``, ``on_poses_changed``) let the map follow the graph without this stage importing
-``mapping``. Poses are (x m, y m, yaw rad) in ``map``
+``mapping``. With ``frontend.icp.replace_map`` the ICP's local map is re-placed at the backend's
+keyframe poses, read right after keyframe n - D's update and applied when keyframe n is added
+(D = max(``replace_delay``, lag): the same point of the candidate stream inline and on the worker).
+Poses are (x m, y m, yaw rad) in ``map``
 (the first keyframe's odometry pose fixes the gauge); times in s; latencies in ms.
 """
 

@@ -2,7 +2,8 @@
 
 Each keyframe scan (``MergedScan`` in ``base_link``) is flattened to z = 0 and registered with
 kiss-icp's point-to-point ICP (``kiss_icp.registration.Registration``) against a kiss-icp voxel
-hash map of the previous keyframes, starting from the wheel-odometry motion. The result is the
+hash map of the previous keyframes (:class:`~mmwave_slam.frontend.local_map.LocalMap`, which can be
+re-placed at better poses: :meth:`IcpOdometry.replace_map`), starting from the wheel-odometry motion. The result is the
 relative motion between keyframes (dx m, dy m, dyaw rad, in the frame of the earlier keyframe,
 the convention of ``WheelOdometry.increment_with_covariance``) with a 3 x 3 covariance from the
 point-to-line Hessian of the final correspondences: along a featureless corridor it is large
