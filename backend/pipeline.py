@@ -255,8 +255,10 @@ class SlamPipeline:
                 except Exception as exc:  # noqa: BLE001
                     self._error("backend", f"candidate {cand.index}", exc)
                     continue
+                start = time.perf_counter()
                 self._keep_estimate(upd.key, self._estimate(near))
-                self._book(self._frame_of(cand), {"graph": upd.graph_ms, "loop": upd.loop_ms})
+                estimate_ms = (time.perf_counter() - start) * 1e3
+                self._book(self._frame_of(cand), {"graph": upd.graph_ms + estimate_ms, "loop": upd.loop_ms})
                 out += self._apply(upd)
                 self._feed_map(item.keyframe.key, cand)
                 continue
