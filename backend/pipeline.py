@@ -22,6 +22,7 @@ Poses are (x m, y m, yaw rad) in ``map``
 from __future__ import annotations
 
 import time
+from array import array
 from collections import Counter, deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -106,7 +107,7 @@ class SlamPipeline:
         self._pending: deque[tuple[Future, Candidate]] = deque()   # on the worker, oldest first
         self._worker_since_redraw = 0   # the worker's copy of _since_redraw (it alone touches it)
         self.store = ScanStore(cache=config.pipeline.scan_cache)
-        self._keyframe_candidate: dict[int, int] = {}               # keyframe key -> candidate index
+        self._keyframe_candidate = array("q")     # keyframe key (0, 1, ...) -> candidate index (-1: none)
         self.backend.set_scan_source(lambda key: planar_xy(self.keyframe_scan(key)))
         icp = config.frontend.icp
         #: keyframes from a backend estimate to its use by the ICP's local map (None: not fed back)
@@ -175,7 +176,16 @@ class SlamPipeline:
 
     def keyframe_scan(self, key: int):
         """The scan (MergedScan, base_link) of keyframe ``key`` (KeyError for an unknown key)."""
-        return self.candidate_scan(self._keyframe_candidate[key])
+        index = self._candidate_of(key)
+        if index is None:
+            raise KeyError(key)
+        return self.candidate_scan(index)
+
+    def _candidate_of(self, key: int) -> int | None:
+        """The candidate index keyframe ``key`` came from, or None for an unknown key."""
+        m = self._keyframe_candidate
+        index = m[key] if 0 <= key < len(m) else -1
+        return index if index >= 0 else None
 
     def replay(self, candidates: list[Candidate], frames: list) -> list[KeyframeUpdate]:
         """Feed candidates computed by an earlier run (``reoptimize``) instead of events; ``frames``
@@ -247,8 +257,11 @@ class SlamPipeline:
             if item is None:
                 cand.scan = None
                 continue
-            self._keyframe_candidate[item.keyframe.key] = cand.index
-            lag, near = self.lag, self._map_keyframes(item.keyframe.key, cand.t)
+            key, m = item.keyframe.key, self._keyframe_candidate
+            if key >= len(m):
+                m.extend([-1] * (key + 1 - len(m)))
+            m[key] = cand.index
+            lag, near = self.lag, self._map_keyframes(key, cand.t)
             if lag == 0:
                 try:
                     upd = self.backend.update(item, cand)
@@ -375,7 +388,7 @@ class SlamPipeline:
 
     def _release(self, key: int, kf: Keyframe) -> None:
         """Drop the in-memory scan of a delivered keyframe (and its candidate): the store has it."""
-        index = self._keyframe_candidate.get(key)
+        index = self._candidate_of(key)
         if index is None or index not in self.store:
             return
         kf.scan, kf.xy = None, None
