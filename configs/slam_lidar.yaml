@@ -220,9 +220,10 @@ frontend:
     # keyframe n - replace_delay are applied when keyframe n is added (the pipeline uses at least
     # pipeline.keyframe_lag, so inline and worker runs agree). A rebuild keeps only the newest
     # replace_scans scans and happens when one moves by > replace_min_shift (m). Measured, 200 s corridor
-    # seeds 1-5, keyframe ATE mean 0.0455 -> 0.0529 m (delay 3): off for the radar; LIDAR: Intel
-    # 400 / 600 / 900 s 0.130 / 0.108 / 0.091 -> 0.093 / 0.077 / 0.075 m, same CPU (docs/frontend.md).
-    replace_map: true
+    # seeds 1-5, keyframe ATE mean 0.0455 -> 0.0529 m (delay 3): off for the radar. LIDAR: also off:
+    # Intel 600 s 0.108 -> 0.077 m, but fr079 600 s (no reference) broke (the map doubled, 102 -> 76 loops
+    # accepted): a wrong or transient correction fed into the odometry is not undone (docs/frontend.md).
+    replace_map: false
     replace_delay: 3
     replace_scans: 100
     replace_min_shift: 0.005
