@@ -188,6 +188,17 @@ class ReducedGraphConfig(Strict):
     max_correction: float = Field(0.1, gt=0, description="m the registration may move the keyframe from the prediction")
     max_correction_angle: float = Field(0.05, gt=0, description="rad the registration may turn it")
     fuse_chi2: float = Field(16.27, gt=0, description="chi2 (3 dof) between a new edge and the one it is fused with")
+    chain_distance: float = Field(1.0, ge=0, description="m of travel a keyframe refused by every near node may "
+                                  "stay on the odometry chain from the last node instead of becoming one (0 = never)")
+    chain_angle: float = Field(0.5, gt=0, description="rad the chain may turn")
+
+
+class MemoryConfig(Strict):
+    """C heap housekeeping of a long run (backend/allocator.py)."""
+
+    # glibc keeps freed chunks resident; malloc_trim(0) returns their pages (docs/performance.md "Allocator")
+    trim_every_keyframes: int = Field(100, ge=0, description="keyframes between two malloc_trim(0) "
+                                      "(glibc only; 0 = never)")
 
 
 class BackendConfig(Strict):
@@ -197,6 +208,7 @@ class BackendConfig(Strict):
     graph: GraphConfig = GraphConfig()
     loop_closure: LoopClosureConfig = LoopClosureConfig()
     reduced_graph: ReducedGraphConfig = ReducedGraphConfig()
+    memory: MemoryConfig = MemoryConfig()
 
     @model_validator(mode="after")
     def _merge_below_keyframe_spacing(self) -> "BackendConfig":

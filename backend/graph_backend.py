@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 
+from mmwave_slam.backend.allocator import Trimmer
 from mmwave_slam.backend.candidates import Candidate, chain_steps
 from mmwave_slam.backend.config import BackendConfig
 from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph, as_array
@@ -160,6 +161,8 @@ class GraphBackend:
         self.switch_refused = ""   # why the full graph could not be handed over (kept full), if so
         self.keyframe_candidates: list[int] = []
         self._since: list[Candidate] = []
+        #: malloc_trim(0) every backend.memory.trim_every_keyframes keyframes (glibc; outside graph/loop ms)
+        self.trimmer = Trimmer(config.memory.trim_every_keyframes)
 
     @property
     def graph(self):
@@ -202,6 +205,7 @@ class GraphBackend:
             loops = self.reduced.search(node)
         end = time.perf_counter()
         self.keyframe_candidates.append(cand.index)
+        self.trimmer.tick()
         return KeyframeUpdate(kf.key, cand.index, cand.t, self.latest(), kf, icp, loops,
                               (mid - start) * 1e3, (end - mid) * 1e3, len(self.graph.update_seconds),
                               len(self.graph.keys))

@@ -40,10 +40,14 @@ from mmwave_slam.backend.keyframes import Keyframe
 from mmwave_slam.backend.kinematics import relative_pose, tangent_covariance, wrap_angle
 from mmwave_slam.backend.loop_closure import LoopRecord
 from mmwave_slam.backend.loop_verify import join_clouds
+from mmwave_slam.backend.spill_rows import SpillRows
 from mmwave_slam.frontend.icp import compose
 
 if TYPE_CHECKING:
     from mmwave_slam.backend.graph_backend import KeyframeInput, OnlineBackend
+
+
+PLACE_CHUNK = 1024   # keyframe places per scratch-file chunk: 32..64 KiB in RAM
 
 
 def invert(delta, cov) -> tuple[np.ndarray, np.ndarray]:
@@ -83,16 +87,17 @@ class ReducedGraph:
 
     Graph keys and loop-closer keys are node ids 0, 1, ...; keyframe keys are the selector's.
     ``keyframe_xy(key)`` gives a keyframe's planar points once its ``xy`` was released (the
-    pipeline's scan store); per keyframe only a node id and an offset (32 bytes) are kept."""
+    pipeline's scan store); per keyframe only a node id and an offset (32 bytes) are kept, the newest
+    ``PLACE_CHUNK``..2x in RAM and older ones in a scratch file (:class:`SpillRows`)."""
 
     def __init__(self, online: "OnlineBackend", config: ReducedGraphConfig):
         self.online, self.config = online, config
         self.graph, self.loops = online.graph, online.loops
         self.node_keyframe = array("q")      # node id -> keyframe key
         self._node_travelled = array("d")    # node id -> its keyframe's wheel path length (m)
-        self._kf_node = array("q")           # keyframe key -> node id
-        self._kf_offset = array("d")         # keyframe key -> offset (x, y, yaw) in the node's frame
+        self._places = SpillRows(4, PLACE_CHUNK, "mmwave-places-")   # row = key: node id, offset (x, y, yaw) in its frame
         self._offset_cov = np.zeros((3, 3))  # covariance of the newest keyframe's offset
+        self._chain_start = (0.0, 0.0)       # (travelled m, offset yaw rad) of the last verified placement
         self._pairs: dict[tuple[int, int], tuple[int, np.ndarray, np.ndarray]] = {}  # (i<j) -> factor id, z, cov
         self._window: deque[Keyframe] = deque(maxlen=self.loops.config.submap_keyframes + 1)
         self._query = np.zeros((0, 2))
@@ -110,9 +115,10 @@ class ReducedGraph:
         for kf in keyframes:
             out.node_keyframe.append(kf.key)
             out._node_travelled.append(kf.travelled)
-            out._kf_node.append(kf.key)
-        out._kf_offset.extend([0.0] * (3 * n))
+        out._places.extend(np.column_stack([np.arange(n, dtype=np.float64), np.zeros((n, 3))]))
         out._window.extend(keyframes[-out._window.maxlen:])
+        if keyframes:
+            out._chain_start = (keyframes[-1].travelled, 0.0)
         out.outcomes["adopted"] = n
         return out
 
@@ -123,14 +129,13 @@ class ReducedGraph:
         keyframe was attached. A keyframe without a finite wheel increment becomes a node on the
         bridge factor (``graph.bridge_sigmas``; counted as ``bridged``)."""
         kf = item.keyframe
-        if kf.key != len(self._kf_node):
-            raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._kf_node)}")
+        if kf.key != len(self._places):
+            raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._places)}")
         self._window.append(kf)
         if kf.key == 0:
             self._query = self._local_cloud(kf.odom)
             return self._chain_node(item)
-        a = self._kf_node[-1]
-        d = np.asarray(self._kf_offset[-3:])
+        a, d = self.place_of(kf.key - 1)
         if item.wheel_delta is None or not np.all(np.isfinite(item.wheel_delta)):   # bad input: bridged node
             self.outcomes["bridged"] += 1
             guess = compose(self.graph.pose(a), d)
@@ -141,11 +146,16 @@ class ReducedGraph:
         pose_a = self.graph.pose(a)
         predicted = compose(pose_a, delta)
         self._query = self._local_cloud(predicted)
-        attached = self._attach(a, delta, cov, predicted, kf.travelled)
+        attached, mapped = self._attach(a, delta, cov, predicted, kf.travelled)
         if attached is not None:
             node, offset, offset_cov = attached
             self._place(node, offset, offset_cov)
+            self._chain_start = (kf.travelled, float(offset[2]))
             self.outcomes["attached"] += 1
+            return None
+        if mapped and self._chain_allows(kf.travelled, delta):
+            self._place(a, delta, cov)
+            self.outcomes["chained"] += 1
             return None
         if a == len(self.node_keyframe) - 1 and self.node_keyframe[a] == kf.key - 1:
             return self._chain_node(item)
@@ -170,21 +180,27 @@ class ReducedGraph:
             node_poses = self.graph.poses()
         else:
             node_poses = np.asarray(gtsam.utilities.extractPose2(values), dtype=np.float64).reshape(-1, 3)
-        nodes = np.frombuffer(self._kf_node, dtype=np.int64)
-        out = compose_many(node_poses[nodes], np.frombuffer(self._kf_offset, dtype=np.float64).reshape(-1, 3))
+        places = self._places.array()
+        out = compose_many(node_poses[places[:, 0].astype(np.int64)], places[:, 1:])
         return dict(enumerate(out))
 
     def latest(self) -> np.ndarray:
         """The newest keyframe's pose (map) from the current estimate."""
-        return compose(self.graph.pose(self._kf_node[-1]), np.asarray(self._kf_offset[-3:]))
+        return compose(*self._pose_of(len(self._places) - 1))
 
     def node_poses(self, poses: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         """Keyframe poses (key -> pose) -> the graph's node poses (node id -> its keyframe's pose)."""
         return {n: poses[k] for n, k in enumerate(self.node_keyframe) if k in poses}
 
     def place_of(self, key: int) -> tuple[int, np.ndarray]:
-        """(node id, offset (x, y, yaw) in the node's frame) of keyframe ``key``."""
-        return int(self._kf_node[key]), np.asarray(self._kf_offset[3 * key: 3 * key + 3])
+        """(node id, offset (x, y, yaw) in the node's frame) of keyframe ``key`` (an old key reads
+        the scratch file; the newest ``PLACE_CHUNK`` are in RAM)."""
+        row = self._places.row(key)
+        return int(row[0]), row[1:]
+
+    def _pose_of(self, key: int) -> tuple[np.ndarray, np.ndarray]:
+        node, offset = self.place_of(key)
+        return self.graph.pose(node), offset
 
     # --- internals ---------------------------------------------------------------------------
 
@@ -198,8 +214,20 @@ class ReducedGraph:
             return icp.delta, icp.covariance
         return item.wheel_delta, item.wheel_covariance
 
-    def _attach(self, a: int, delta, cov, predicted, travelled: float) -> tuple[int, np.ndarray, np.ndarray] | None:
-        """The node, offset and offset covariance the keyframe attaches to, or None (reason counted)."""
+    def _chain_allows(self, travelled: float, delta) -> bool:
+        """Whether a keyframe refused by every near node may stay on the odometry chain from the
+        previous keyframe's node (offset ``delta``): its path since the last verified placement (a
+        node, or an attachment by registration) is at most ``chain_distance`` m and ``chain_angle``
+        rad (yaw of the offset against the one placed then)."""
+        cfg = self.config
+        t0, yaw0 = self._chain_start
+        return (cfg.chain_distance > 0 and travelled - t0 <= cfg.chain_distance
+                and abs(wrap_angle(float(delta[2]) - yaw0)) <= cfg.chain_angle)
+
+    def _attach(self, a: int, delta, cov, predicted,
+                travelled: float) -> tuple[tuple[int, np.ndarray, np.ndarray] | None, bool]:
+        """(The node, offset and offset covariance the keyframe attaches to, or None (reason counted);
+        whether a node was near the prediction, i.e. the keyframe is in mapped ground)."""
         cfg = self.config
         poses = self.graph.poses()
         dist = np.hypot(poses[:, 0] - predicted[0], poses[:, 1] - predicted[1])
@@ -209,24 +237,24 @@ class ReducedGraph:
                         (dist <= cfg.merge_distance) & (turn <= cfg.merge_angle))
         if not near.any():
             self.outcomes["no_node_near"] += 1
-            return None
+            return None, False
         b = int(np.argmin(np.where(near, dist, np.inf)))
         guess = relative_pose(poses[b], predicted)
         reason, r, cov_r, _, _ = self.loops.register_to(b, self._query, guess)
         if reason != "accepted":
             self.outcomes[f"refused_{reason}"] += 1
-            return None
+            return None, True
         corr = r - guess
         if np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(wrap_angle(corr[2])) > cfg.max_correction_angle:
             self.outcomes["refused_correction"] += 1
-            return None
+            return None, True
         if b != a:
             z, cz = compose_with_covariance(delta, cov, *invert(r, cov_r))
             z[2] = wrap_angle(z[2])
             if not self._edge(a, b, z, cz):
                 self.outcomes["refused_inconsistent"] += 1
-                return None
-        return b, r, cov_r
+                return None, True
+        return (b, r, cov_r), True
 
     def _edge(self, a: int, b: int, z, cov) -> bool:
         """Add the factor a -> b, or fuse it into the one already between the pair (replaced in
@@ -283,12 +311,12 @@ class ReducedGraph:
         self.node_keyframe.append(kf.key)
         self._node_travelled.append(kf.travelled)
         self._place(node.key, np.zeros(3), np.zeros((3, 3)))
+        self._chain_start = (kf.travelled, 0.0)
         self.outcomes["node"] += 1
         return node.key
 
     def _place(self, node: int, offset: np.ndarray, cov: np.ndarray) -> None:
-        self._kf_node.append(node)
-        self._kf_offset.extend(float(v) for v in offset)
+        self._places.append([node, *(float(v) for v in offset)])
         self._offset_cov = np.asarray(cov, dtype=np.float64)
 
     def xy(self, key: int) -> np.ndarray:

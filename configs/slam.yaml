@@ -237,6 +237,17 @@ backend:
     max_correction: 0.1
     max_correction_angle: 0.05
     fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
+    # A keyframe in mapped ground (a node within merge range) whose attachment is refused stays on the
+    # odometry chain from the previous keyframe's node (offset = the composed ICP/wheel increment and its
+    # covariance) until the chain has run chain_distance m / turned chain_angle rad since the last node or
+    # verified attachment; then (or in unmapped ground) it becomes a node as before. 30-minute run:
+    # docs/performance.md "Reduced graph: odometry chain, allocator" (0 = every refused keyframe a node).
+    chain_distance: 1.0
+    chain_angle: 0.5
+  memory:
+    # glibc keeps freed chunks resident; malloc_trim(0) every N keyframes returns their whole pages to
+    # the OS (no-op without glibc; 0 = never). docs/performance.md "Reduced graph: odometry chain, allocator".
+    trim_every_keyframes: 100
 frontend:
   merge:
     # Radar frames collected per merged scan, s: the thesis's pointcloud_to_laserscan scan_time 0.1 s.

@@ -176,6 +176,80 @@ def test_fuse_and_invert():
     np.testing.assert_allclose(np.cov(inv.T), invert(z, c * 0.01)[1], rtol=0.05, atol=2e-6)
 
 
+def _drive_refusing(backend: GraphBackend, items, refuse) -> dict[int, tuple[int, np.ndarray]]:
+    """Feed every keyframe with the attachment registration refused ("ambiguous") for the keys in
+    ``refuse``; returns, for each refused key, (node id, offset) of the previous keyframe's node and
+    the offset composed with its odometry step (what the odometry chain predicts)."""
+    from mmwave_slam.backend.candidates import compose_with_covariance
+
+    backend.set_scan_source(lambda key: items[key].keyframe.xy)
+    current, expected = {"key": -1}, {}
+    loops = backend.loops
+    register_to = loops.register_to
+
+    def register(b, query, guess):
+        out = register_to(b, query, guess)
+        return ("ambiguous", *out[1:]) if current["key"] in refuse else out
+
+    loops.register_to = register
+    for item in items:
+        key = current["key"] = item.keyframe.key
+        red = backend.reduced
+        if key in refuse and red is not None:
+            a, d = red.place_of(key - 1)
+            delta, _ = compose_with_covariance(d, red._offset_cov, *red._step(item))
+            expected[key] = (a, delta)
+        backend.update(item, SimpleNamespace(index=key, t=item.keyframe.t))
+    return expected
+
+
+def test_a_refused_keyframe_in_mapped_ground_stays_on_the_odometry_chain(monkeypatch):
+    """Lap 2 with three keyframes' registrations refused (0.6 m of travel, inside chain_distance): each
+    is placed on the previous keyframe's node with the composed odometry offset (no new node); its pose
+    is node (+) offset; lap 1 (unmapped ground) made a node per keyframe all the same. Places in chunks
+    of 4: the checked keyframes' places are read back from the scratch file."""
+    from mmwave_slam.backend import reduced_graph
+
+    monkeypatch.setattr(reduced_graph, "PLACE_CHUNK", 4)
+    items, truth = _laps(2, seed=7)
+    items = items[:LAP + 25]
+    backend = _backend(True)
+    refuse = {LAP + 10, LAP + 11, LAP + 12}
+    expected = _drive_refusing(backend, items, refuse)
+    red = backend.reduced
+    assert red.outcomes["chained"] == 3 and red.outcomes["refused_ambiguous"] == 3, red.outcomes
+    assert all(red.node_keyframe[red.place_of(k)[0]] == k for k in range(LAP - 3))   # lap 1: nodes
+    poses = backend.poses()
+    for key in sorted(refuse):
+        node, offset = red.place_of(key)
+        assert node == expected[key][0] and red.node_keyframe[node] != key
+        np.testing.assert_allclose(offset[:2], expected[key][1][:2], atol=1e-12)
+        assert wrap_angle(offset[2] - expected[key][1][2]) == pytest.approx(0.0, abs=1e-12)
+        np.testing.assert_allclose(poses[key], compose(backend.graph.pose(node), offset), atol=1e-9)
+        assert np.hypot(*(poses[key][:2] - truth[key][:2])) < 0.05
+    assert red.nodes <= LAP + 5
+    assert red._places.ram_base > max(refuse) and len(poses) == len(items)   # spilled, still every pose
+
+
+def test_the_chain_ends_after_chain_distance_and_is_off_at_zero():
+    """Every registration of lap 2 refused: the chain makes a node once it has run chain_distance
+    (1 m: ~13 on a 12.6 m lap instead of one per keyframe); chain_distance 0 makes every refused
+    keyframe a node (the rule before the chain)."""
+    items, _ = _laps(2, seed=8)
+    refuse = set(range(LAP + 1, 2 * LAP + 1))
+    nodes = {}
+    for dist in (1.0, 0.0):
+        backend = _backend(True)
+        rg = backend.config.reduced_graph.model_copy(update={"chain_distance": dist})
+        backend.reduced.config = rg
+        _drive_refusing(backend, items, refuse)
+        red = backend.reduced
+        nodes[dist] = (sum(k > LAP for k in red.node_keyframe), red.outcomes["chained"])
+    (n_chain, chained), (n_off, chained_off) = nodes[1.0], nodes[0.0]
+    assert 8 <= n_chain <= 16 and chained >= LAP - 16, nodes
+    assert chained_off == 0 and n_off >= LAP - 5, nodes
+
+
 def test_merge_range_must_be_below_keyframe_spacing():
     with pytest.raises(ValueError, match="recent_merge_distance"):
         BackendConfig(reduced_graph=ReducedGraphConfig(enabled=True, recent_merge_distance=0.25))
@@ -228,8 +302,9 @@ def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path, room_b
 
     red = run_log(room_bag, tmp_path / "reduced", config=_configs()["reduced"], progress=False)
     assert red["keyframes"] > 120
-    assert red["graph"]["nodes"] < 0.8 * red["keyframes"]                  # measured 83 of 134
-    assert red["graph"]["reduced_graph"]["attached"] == red["keyframes"] - red["graph"]["nodes"]
+    assert red["graph"]["nodes"] < 0.8 * red["keyframes"]                  # measured 69 of 134 (83 unchained)
+    outcomes = red["graph"]["reduced_graph"]
+    assert outcomes["attached"] + outcomes["chained"] == red["keyframes"] - red["graph"]["nodes"]
     out = tmp_path / "reduced"
     assert len(_rows(out / "trajectory.tum")) == red["keyframes"]
     assert len(_rows(out / "trajectory_scans.tum")) == red["merged_frames"]
