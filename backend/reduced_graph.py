@@ -16,9 +16,12 @@ keyframe spacing: driving on adds nodes, standing still does not) is the candida
 when its local cloud (k at ``predicted`` and its ``submap_keyframes`` predecessors at their estimates) registers on
 b's submap (:meth:`LoopCloser.register_to`: fitness, RMSE, uniqueness), the registration moves it
 less than ``max_correction`` / ``max_correction_angle`` from the prediction, and (b != a) the factor
-a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). Otherwise k becomes node n:
-with the standard wheel + ICP factors of ``OnlineBackend`` when k-1 is node n-1 itself, else on one
-factor a -> n = D. Loops are searched for new nodes only (the loop closer sees the nodes).
+a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). A refused k with a node near
+(mapped ground; not for a too-large correction, which is a loop to close) stays on the odometry
+chain: it is placed at a with offset D (covariance composed on), while the chain has run at most
+``chain_distance`` m / ``chain_angle`` rad since the last node or registered attachment. Otherwise k
+becomes node n: with the standard wheel + ICP factors of ``OnlineBackend`` when k-1 is node n-1
+itself, else on one factor a -> n = D. Loops are searched for new nodes only (the loop closer sees the nodes).
 Poses (x m, y m, yaw rad) in ``map``; increments in the frame of their first pose with 3 x 3
 covariances in that frame (the convention of ``PoseGraph.add_between``).
 """
@@ -146,14 +149,14 @@ class ReducedGraph:
         pose_a = self.graph.pose(a)
         predicted = compose(pose_a, delta)
         self._query = self._local_cloud(predicted)
-        attached, mapped = self._attach(a, delta, cov, predicted, kf.travelled)
+        attached, chainable = self._attach(a, delta, cov, predicted, kf.travelled)
         if attached is not None:
             node, offset, offset_cov = attached
             self._place(node, offset, offset_cov)
             self._chain_start = (kf.travelled, float(offset[2]))
             self.outcomes["attached"] += 1
             return None
-        if mapped and self._chain_allows(kf.travelled, delta):
+        if chainable and self._chain_allows(kf.travelled, delta):
             self._place(a, delta, cov)
             self.outcomes["chained"] += 1
             return None
@@ -227,7 +230,9 @@ class ReducedGraph:
     def _attach(self, a: int, delta, cov, predicted,
                 travelled: float) -> tuple[tuple[int, np.ndarray, np.ndarray] | None, bool]:
         """(The node, offset and offset covariance the keyframe attaches to, or None (reason counted);
-        whether a node was near the prediction, i.e. the keyframe is in mapped ground)."""
+        whether a refused keyframe may stay on the odometry chain: a node was near the prediction
+        (mapped ground) and the registration did not find the graph off by more than ``max_correction``
+        there (that is a loop still to close: the keyframe becomes a node the loop closer sees))."""
         cfg = self.config
         poses = self.graph.poses()
         dist = np.hypot(poses[:, 0] - predicted[0], poses[:, 1] - predicted[1])
@@ -247,7 +252,7 @@ class ReducedGraph:
         corr = r - guess
         if np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(wrap_angle(corr[2])) > cfg.max_correction_angle:
             self.outcomes["refused_correction"] += 1
-            return None, True
+            return None, False
         if b != a:
             z, cz = compose_with_covariance(delta, cov, *invert(r, cov_r))
             z[2] = wrap_angle(z[2])

@@ -176,10 +176,10 @@ def test_fuse_and_invert():
     np.testing.assert_allclose(np.cov(inv.T), invert(z, c * 0.01)[1], rtol=0.05, atol=2e-6)
 
 
-def _drive_refusing(backend: GraphBackend, items, refuse) -> dict[int, tuple[int, np.ndarray]]:
-    """Feed every keyframe with the attachment registration refused ("ambiguous") for the keys in
-    ``refuse``; returns, for each refused key, (node id, offset) of the previous keyframe's node and
-    the offset composed with its odometry step (what the odometry chain predicts)."""
+def _drive_refusing(backend: GraphBackend, items, refuse, correction: bool = False) -> dict[int, tuple[int, np.ndarray]]:
+    """Feed every keyframe with the attachment registration refused ("ambiguous"; or, ``correction``,
+    accepted 0.3 m off the prediction) for the keys in ``refuse``; returns, for each refused key, the
+    previous keyframe's node and its offset composed with the odometry step (the chain's prediction)."""
     from mmwave_slam.backend.candidates import compose_with_covariance
 
     backend.set_scan_source(lambda key: items[key].keyframe.xy)
@@ -189,7 +189,9 @@ def _drive_refusing(backend: GraphBackend, items, refuse) -> dict[int, tuple[int
 
     def register(b, query, guess):
         out = register_to(b, query, guess)
-        return ("ambiguous", *out[1:]) if current["key"] in refuse else out
+        if current["key"] not in refuse:
+            return out
+        return ("accepted", guess + np.array([0.3, 0.0, 0.0]), *out[2:]) if correction else ("ambiguous", *out[1:])
 
     loops.register_to = register
     for item in items:
@@ -234,20 +236,21 @@ def test_a_refused_keyframe_in_mapped_ground_stays_on_the_odometry_chain(monkeyp
 def test_the_chain_ends_after_chain_distance_and_is_off_at_zero():
     """Every registration of lap 2 refused: the chain makes a node once it has run chain_distance
     (1 m: ~13 on a 12.6 m lap instead of one per keyframe); chain_distance 0 makes every refused
-    keyframe a node (the rule before the chain)."""
+    keyframe a node (the rule before the chain), and so does a too-large correction (a loop to close)."""
     items, _ = _laps(2, seed=8)
     refuse = set(range(LAP + 1, 2 * LAP + 1))
     nodes = {}
-    for dist in (1.0, 0.0):
+    for dist, correction in ((1.0, False), (0.0, False), (1.0, True)):
         backend = _backend(True)
         rg = backend.config.reduced_graph.model_copy(update={"chain_distance": dist})
         backend.reduced.config = rg
-        _drive_refusing(backend, items, refuse)
+        _drive_refusing(backend, items, refuse, correction)
         red = backend.reduced
-        nodes[dist] = (sum(k > LAP for k in red.node_keyframe), red.outcomes["chained"])
-    (n_chain, chained), (n_off, chained_off) = nodes[1.0], nodes[0.0]
+        nodes[dist, correction] = (sum(k > LAP for k in red.node_keyframe), red.outcomes["chained"])
+    (n_chain, chained), (n_off, chained_off), (n_corr, chained_corr) = nodes.values()
     assert 8 <= n_chain <= 16 and chained >= LAP - 16, nodes
     assert chained_off == 0 and n_off >= LAP - 5, nodes
+    assert chained_corr == 0 and n_corr >= LAP - 5, nodes
 
 
 def test_merge_range_must_be_below_keyframe_spacing():
