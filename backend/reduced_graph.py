@@ -85,6 +85,41 @@ def compose_many(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
                             wrap_angle(poses[:, 2] + deltas[:, 2])])
 
 
+class PairFactors:
+    """Node pair (i, j), i < j < 2**32 -> (factor id, increment z (x, y, yaw) from i to j, its 3 x 3
+    covariance in i's frame) of the pair's one odometry factor: 13 float64 per pair in one array
+    (~0.2 kB a pair where a tuple of two arrays took ~0.5 kB); values read back are the ones stored."""
+
+    WIDTH = 13
+
+    def __init__(self):
+        self._slot: dict[int, int] = {}
+        self._rows = array("d")
+
+    def __len__(self) -> int:
+        return len(self._slot)
+
+    def get(self, i: int, j: int) -> tuple[int, np.ndarray, np.ndarray] | None:
+        slot = self._slot.get(i << 32 | j)
+        if slot is None:
+            return None
+        row = np.asarray(self._rows[self.WIDTH * slot: self.WIDTH * (slot + 1)])
+        return int(row[0]), row[1:4], row[4:].reshape(3, 3)
+
+    def put(self, i: int, j: int, fid: int, z, cov) -> None:
+        """Set (or replace) the pair's factor id, increment and covariance."""
+        if not 0 <= i < j < 2 ** 32:
+            raise ValueError(f"pair ({i}, {j}): need 0 <= i < j < 2**32")
+        row = [float(fid), *np.asarray(z, dtype=np.float64).ravel(), *np.asarray(cov, dtype=np.float64).ravel()]
+        if len(row) != self.WIDTH:
+            raise ValueError(f"pair ({i}, {j}): z must have 3 values and cov 3 x 3")
+        slot = self._slot.setdefault(i << 32 | j, len(self._slot))
+        if slot == len(self._rows) // self.WIDTH:
+            self._rows.extend(row)
+        else:
+            self._rows[self.WIDTH * slot: self.WIDTH * (slot + 1)] = array("d", row)
+
+
 class ReducedGraph:
     """Keyframes -> nodes or attachments of an :class:`OnlineBackend`'s graph (see the module doc).
 
@@ -101,7 +136,7 @@ class ReducedGraph:
         self._places = SpillRows(4, PLACE_CHUNK, "mmwave-places-")   # row = key: node id, offset (x, y, yaw) in its frame
         self._offset_cov = np.zeros((3, 3))  # covariance of the newest keyframe's offset
         self._chain_start = (0.0, 0.0)       # (travelled m, offset yaw rad) of the last verified placement
-        self._pairs: dict[tuple[int, int], tuple[int, np.ndarray, np.ndarray]] = {}  # (i<j) -> factor id, z, cov
+        self._pairs = PairFactors()          # (i<j) -> factor id, z, cov of the pair's odometry factor
         self._window: deque[Keyframe] = deque(maxlen=self.loops.config.submap_keyframes + 1)
         self._query = np.zeros((0, 2))
         self.keyframe_xy: Callable[[int], np.ndarray] | None = None
@@ -267,7 +302,7 @@ class ReducedGraph:
         i, j = (a, b) if a < b else (b, a)
         if a > b:
             z, cov = invert(z, cov)
-        old = self._pairs.get((i, j))
+        old = self._pairs.get(i, j)
         if old is not None:
             z, cov, chi2 = fuse(old[1], old[2], z, cov)
             if chi2 > self.config.fuse_chi2:
@@ -279,7 +314,7 @@ class ReducedGraph:
         except (GraphUpdateError, ValueError):   # refused or rolled back: the old factor is active again
             self.graph.discard_pending()
             return False
-        self._pairs[(i, j)] = (fid, z, cov)
+        self._pairs.put(i, j, fid, z, cov)
         self.outcomes["fused" if old is not None else "edges"] += 1
         return True
 
@@ -296,7 +331,7 @@ class ReducedGraph:
             graph.add_pose(node.key, guess)
             fid = graph.add_between(a, node.key, delta, cov, "odometry")
             graph.update()
-            self._pairs[(a, node.key)] = (fid, delta, cov)
+            self._pairs.put(a, node.key, fid, delta, cov)
         except (GraphUpdateError, ValueError):   # refused or rolled back: enter on the weak bridge factor
             graph.discard_pending()
             graph.add_pose(node.key, guess)

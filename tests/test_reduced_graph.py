@@ -13,7 +13,7 @@ from mmwave_slam.backend.config import BackendConfig, ReducedGraphConfig, load_b
 from mmwave_slam.backend.keyframes import Keyframe
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.graph_backend import GraphBackend, KeyframeInput
-from mmwave_slam.backend.reduced_graph import fuse, invert
+from mmwave_slam.backend.reduced_graph import PairFactors, fuse, invert
 from mmwave_slam.frontend.icp import compose
 from mmwave_slam.frontend.scan import MergedScan
 
@@ -251,6 +251,23 @@ def test_the_chain_ends_after_chain_distance_and_is_off_at_zero():
     assert 8 <= n_chain <= 16 and chained >= LAP - 16, nodes
     assert chained_off == 0 and n_off >= LAP - 5, nodes
     assert chained_corr == 0 and n_corr >= LAP - 5, nodes
+
+
+def test_pair_factors_store_exact_values():
+    pairs, rng = PairFactors(), np.random.default_rng(3)
+    z, c = rng.normal(size=3), rng.normal(size=(3, 3))
+    pairs.put(2, 7, 41, z, c)
+    pairs.put(0, 2 ** 32 - 1, 5, -z, c.T)
+    assert pairs.get(7, 2) is None and pairs.get(2, 8) is None and len(pairs) == 2
+    fid, z2, c2 = pairs.get(2, 7)
+    assert fid == 41 and np.array_equal(z2, z) and np.array_equal(c2, c)
+    pairs.put(2, 7, 42, z * 2, c * 2)                   # replaced in place
+    fid, z2, c2 = pairs.get(2, 7)
+    assert fid == 42 and np.array_equal(z2, z * 2) and np.array_equal(c2, c * 2) and len(pairs) == 2
+    assert np.array_equal(pairs.get(0, 2 ** 32 - 1)[1], -z)
+    for bad in ((3, 3, z, c), (4, 2, z, c), (1, 2, z[:2], c), (1, 2, z, c[:2])):
+        with pytest.raises(ValueError, match="pair"):
+            pairs.put(bad[0], bad[1], 0, bad[2], bad[3])
 
 
 def test_merge_range_must_be_below_keyframe_spacing():
