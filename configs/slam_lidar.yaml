@@ -168,6 +168,10 @@ backend:
     max_correction: 0.1
     max_correction_angle: 0.05
     fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
+    chain_distance: 1.0        # as slam.yaml (the odometry chain of a refused keyframe in mapped ground)
+    chain_angle: 0.5
+  memory:
+    trim_every_keyframes: 100  # as slam.yaml: malloc_trim(0) every 100 keyframes (glibc)
 frontend:
   merge:
     # Radar frames collected per merged scan, s: the thesis's pointcloud_to_laserscan scan_time 0.1 s.
