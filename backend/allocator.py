@@ -1,14 +1,15 @@
 """Give the C heap's free pages back to the OS in a long-lived process (glibc only; a no-op elsewhere).
 
-glibc keeps freed memory in its heaps: a run that allocates and frees numpy temporaries, gtsam factors
-and Python buffers of varied sizes for half an hour holds tens of MiB of free-but-resident chunks
-(``mallinfo2().fordblks``; measured in docs/performance.md "Allocator"). glibc only returns the top of
-a heap on its own; ``malloc_trim(0)`` also ``madvise``s every whole free page inside the heaps, so the
-resident set drops while the heap's layout (and every computed value) stays the same.
+glibc keeps freed chunks in its heaps and returns only the top of a heap on its own; ``malloc_trim(0)``
+also ``madvise``s every whole free page inside the heaps, so the resident set drops while the heap's
+layout (and every computed value) stays the same. On the 30-minute corridor run the pipeline holds
+3-8 MiB free in the heap (``mallinfo2().fordblks``); a trim every 100 keyframes returns ~2.8 MiB each
+time for ~0.7 ms (docs/performance.md "Reduced graph: odometry chain, allocator").
 
-:func:`trim` calls it once; :class:`Trimmer` calls it every ``every`` ticks (e.g. keyframes) and
-keeps the count and the CPU seconds spent (of the calling thread). Where the C library has no ``malloc_trim`` (musl, macOS,
-Windows) both do nothing and report it.
+:func:`trim` calls it once; :class:`Trimmer` calls it every ``every`` ticks (e.g. keyframes) and keeps
+the count and the CPU seconds spent (of the calling thread). Where the C library has no
+``malloc_trim`` (musl, macOS, Windows) both do nothing and report it. glibc holds each arena's lock
+while it trims (up to ~9 ms measured): other threads' mallocs wait that long.
 """
 
 from __future__ import annotations

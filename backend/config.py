@@ -196,7 +196,8 @@ class ReducedGraphConfig(Strict):
 class MemoryConfig(Strict):
     """C heap housekeeping of a long run (backend/allocator.py)."""
 
-    # glibc keeps freed chunks resident; malloc_trim(0) returns their pages (docs/performance.md "Allocator")
+    # glibc keeps freed chunks resident; malloc_trim(0) returns their pages (docs/performance.md
+    # "Reduced graph: odometry chain, allocator": ~2.8 MiB per call for ~0.7 ms every 100 keyframes)
     trim_every_keyframes: int = Field(100, ge=0, description="keyframes between two malloc_trim(0) "
                                       "(glibc only; 0 = never)")
 

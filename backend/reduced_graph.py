@@ -164,7 +164,7 @@ class ReducedGraph:
 
     def add(self, item: "KeyframeInput") -> int | None:
         """Place one keyframe (keys in order 0, 1, ...); returns the new node id, or None when the
-        keyframe was attached. A keyframe without a finite wheel increment becomes a node on the
+        keyframe was attached (by registration, or on the odometry chain). A keyframe without a finite wheel increment becomes a node on the
         bridge factor (``graph.bridge_sigmas``; counted as ``bridged``)."""
         kf = item.keyframe
         if kf.key != len(self._places):

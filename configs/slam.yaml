@@ -237,11 +237,12 @@ backend:
     max_correction: 0.1
     max_correction_angle: 0.05
     fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
-    # A keyframe in mapped ground (a node within merge range) whose attachment is refused stays on the
-    # odometry chain from the previous keyframe's node (offset = the composed ICP/wheel increment and its
-    # covariance) until the chain has run chain_distance m / turned chain_angle rad since the last node or
-    # verified attachment; then (or in unmapped ground) it becomes a node as before. 30-minute run:
-    # docs/performance.md "Reduced graph: odometry chain, allocator" (0 = every refused keyframe a node).
+    # A keyframe in mapped ground (a node within merge range) whose attachment is refused (not for a
+    # too-large correction: a loop to close) stays on the odometry chain from the previous keyframe's node
+    # (offset = the composed ICP/wheel increment and its covariance) until the chain has run chain_distance
+    # m / turned chain_angle rad since the last node or verified attachment; then (or in unmapped ground)
+    # it becomes a node as before. 30-minute run: 1071 nodes instead of 1226, ATE 0.042 m instead of 0.050
+    # (docs/performance.md "Reduced graph: odometry chain, allocator"); 0 = every refused keyframe a node.
     chain_distance: 1.0
     chain_angle: 0.5
   memory:
