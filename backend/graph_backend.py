@@ -159,7 +159,6 @@ class GraphBackend:
         self.reduced = ReducedGraph(self.online, rg) if rg.enabled and rg.full_graph_nodes == 0 else None
         self._keyframe_xy: Callable[[int], np.ndarray] | None = None
         self.switch_refused = ""   # why the full graph could not be handed over (kept full), if so
-        self.keyframe_candidates: list[int] = []
         self._since: list[Candidate] = []
         #: malloc_trim(0) every backend.memory.trim_every_keyframes keyframes (glibc; outside graph/loop ms)
         self.trimmer = Trimmer(config.memory.trim_every_keyframes)
@@ -204,7 +203,6 @@ class GraphBackend:
             mid = time.perf_counter()
             loops = self.reduced.search(node)
         end = time.perf_counter()
-        self.keyframe_candidates.append(cand.index)
         self.trimmer.tick()
         return KeyframeUpdate(kf.key, cand.index, cand.t, self.latest(), kf, icp, loops,
                               (mid - start) * 1e3, (end - mid) * 1e3, len(self.graph.update_seconds),
