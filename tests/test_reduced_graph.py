@@ -13,7 +13,7 @@ from mmwave_slam.backend.config import BackendConfig, ReducedGraphConfig, load_b
 from mmwave_slam.backend.keyframes import Keyframe
 from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.graph_backend import GraphBackend, KeyframeInput
-from mmwave_slam.backend.reduced_graph import fuse, invert
+from mmwave_slam.backend.reduced_graph import PairFactors, fuse, invert
 from mmwave_slam.frontend.icp import compose
 from mmwave_slam.frontend.scan import MergedScan
 
@@ -188,6 +188,100 @@ def test_fuse_and_invert():
     np.testing.assert_allclose(np.cov(inv.T), invert(z, c * 0.01)[1], rtol=0.05, atol=2e-6)
 
 
+def _drive_refusing(backend: GraphBackend, items, refuse, correction: bool = False) -> dict[int, tuple[int, np.ndarray]]:
+    """Feed every keyframe with the attachment registration refused ("ambiguous"; or, ``correction``,
+    accepted 0.3 m off the prediction) for the keys in ``refuse``; returns, for each refused key, the
+    previous keyframe's node and its offset composed with the odometry step (the chain's prediction)."""
+    from mmwave_slam.backend.candidates import compose_with_covariance
+
+    backend.set_scan_source(lambda key: items[key].keyframe.xy)
+    current, expected = {"key": -1}, {}
+    loops = backend.loops
+    register_to = loops.register_to
+
+    def register(b, query, guess):
+        out = register_to(b, query, guess)
+        if current["key"] not in refuse:
+            return out
+        return ("accepted", guess + np.array([0.3, 0.0, 0.0]), *out[2:]) if correction else ("ambiguous", *out[1:])
+
+    loops.register_to = register
+    for item in items:
+        key = current["key"] = item.keyframe.key
+        red = backend.reduced
+        if key in refuse and red is not None:
+            a, d = red.place_of(key - 1)
+            delta, _ = compose_with_covariance(d, red._offset_cov, *red._step(item))
+            expected[key] = (a, delta)
+        backend.update(item, SimpleNamespace(index=key, t=item.keyframe.t))
+    return expected
+
+
+def test_a_refused_keyframe_in_mapped_ground_stays_on_the_odometry_chain(monkeypatch):
+    """Lap 2 with three keyframes' registrations refused (0.6 m of travel, inside chain_distance): each
+    is placed on the previous keyframe's node with the composed odometry offset (no new node); its pose
+    is node (+) offset; lap 1 (unmapped ground) made a node per keyframe all the same. Places in chunks
+    of 4: the checked keyframes' places are read back from the scratch file."""
+    from mmwave_slam.backend import reduced_graph
+
+    monkeypatch.setattr(reduced_graph, "PLACE_CHUNK", 4)
+    items, truth = _laps(2, seed=7)
+    items = items[:LAP + 25]
+    backend = _backend(True)
+    refuse = {LAP + 10, LAP + 11, LAP + 12}
+    expected = _drive_refusing(backend, items, refuse)
+    red = backend.reduced
+    assert red.outcomes["chained"] == 3 and red.outcomes["refused_ambiguous"] == 3, red.outcomes
+    assert all(red.node_keyframe[red.place_of(k)[0]] == k for k in range(LAP - 3))   # lap 1: nodes
+    poses = backend.poses()
+    for key in sorted(refuse):
+        node, offset = red.place_of(key)
+        assert node == expected[key][0] and red.node_keyframe[node] != key
+        np.testing.assert_allclose(offset[:2], expected[key][1][:2], atol=1e-12)
+        assert wrap_angle(offset[2] - expected[key][1][2]) == pytest.approx(0.0, abs=1e-12)
+        np.testing.assert_allclose(poses[key], compose(backend.graph.pose(node), offset), atol=1e-9)
+        assert np.hypot(*(poses[key][:2] - truth[key][:2])) < 0.05
+    assert red.nodes <= LAP + 5
+    assert red._places.ram_base > max(refuse) and len(poses) == len(items)   # spilled, still every pose
+
+
+def test_the_chain_ends_after_chain_distance_and_is_off_at_zero():
+    """Every registration of lap 2 refused: the chain makes a node once it has run chain_distance
+    (1 m: ~13 on a 12.6 m lap instead of one per keyframe); chain_distance 0 makes every refused
+    keyframe a node (the rule before the chain), and so does a too-large correction (a loop to close)."""
+    items, _ = _laps(2, seed=8)
+    refuse = set(range(LAP + 1, 2 * LAP + 1))
+    nodes = {}
+    for dist, correction in ((1.0, False), (0.0, False), (1.0, True)):
+        backend = _backend(True)
+        rg = backend.config.reduced_graph.model_copy(update={"chain_distance": dist})
+        backend.reduced.config = rg
+        _drive_refusing(backend, items, refuse, correction)
+        red = backend.reduced
+        nodes[dist, correction] = (sum(k > LAP for k in red.node_keyframe), red.outcomes["chained"])
+    (n_chain, chained), (n_off, chained_off), (n_corr, chained_corr) = nodes.values()
+    assert 8 <= n_chain <= 16 and chained >= LAP - 16, nodes
+    assert chained_off == 0 and n_off >= LAP - 5, nodes
+    assert chained_corr == 0 and n_corr >= LAP - 5, nodes
+
+
+def test_pair_factors_store_exact_values():
+    pairs, rng = PairFactors(), np.random.default_rng(3)
+    z, c = rng.normal(size=3), rng.normal(size=(3, 3))
+    pairs.put(2, 7, 41, z, c)
+    pairs.put(0, 2 ** 32 - 1, 5, -z, c.T)
+    assert pairs.get(7, 2) is None and pairs.get(2, 8) is None and len(pairs) == 2
+    fid, z2, c2 = pairs.get(2, 7)
+    assert fid == 41 and np.array_equal(z2, z) and np.array_equal(c2, c)
+    pairs.put(2, 7, 42, z * 2, c * 2)                   # replaced in place
+    fid, z2, c2 = pairs.get(2, 7)
+    assert fid == 42 and np.array_equal(z2, z * 2) and np.array_equal(c2, c * 2) and len(pairs) == 2
+    assert np.array_equal(pairs.get(0, 2 ** 32 - 1)[1], -z)
+    for bad in ((3, 3, z, c), (4, 2, z, c), (1, 2, z[:2], c), (1, 2, z, c[:2])):
+        with pytest.raises(ValueError, match="pair"):
+            pairs.put(bad[0], bad[1], 0, bad[2], bad[3])
+
+
 def test_merge_range_must_be_below_keyframe_spacing():
     with pytest.raises(ValueError, match="recent_merge_distance"):
         BackendConfig(reduced_graph=ReducedGraphConfig(enabled=True, recent_merge_distance=0.25))
@@ -240,8 +334,9 @@ def test_pipeline_end_to_end_on_a_room_driven_round_three_times(tmp_path, room_b
 
     red = run_log(room_bag, tmp_path / "reduced", config=_configs()["reduced"], progress=False)
     assert red["keyframes"] > 120
-    assert red["graph"]["nodes"] < 0.8 * red["keyframes"]                  # measured 83 of 134
-    assert red["graph"]["reduced_graph"]["attached"] == red["keyframes"] - red["graph"]["nodes"]
+    assert red["graph"]["nodes"] < 0.8 * red["keyframes"]                  # measured 69 of 134 (83 unchained)
+    outcomes = red["graph"]["reduced_graph"]
+    assert outcomes["attached"] + outcomes["chained"] == red["keyframes"] - red["graph"]["nodes"]
     out = tmp_path / "reduced"
     assert len(_rows(out / "trajectory.tum")) == red["keyframes"]
     assert len(_rows(out / "trajectory_scans.tum")) == red["merged_frames"]
