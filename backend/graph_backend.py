@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 
+from mmwave_slam.backend.allocator import Trimmer
 from mmwave_slam.backend.candidates import Candidate, chain_steps
 from mmwave_slam.backend.config import BackendConfig
 from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph, as_array
@@ -159,6 +160,8 @@ class GraphBackend:
         self._keyframe_xy: Callable[[int], np.ndarray] | None = None
         self.switch_refused = ""   # why the full graph could not be handed over (kept full), if so
         self._since: list[Candidate] = []
+        #: malloc_trim(0) every backend.memory.trim_every_keyframes keyframes (glibc; outside graph/loop ms)
+        self.trimmer = Trimmer(config.memory.trim_every_keyframes)
 
     @property
     def graph(self):
@@ -200,6 +203,7 @@ class GraphBackend:
             mid = time.perf_counter()
             loops = self.reduced.search(node)
         end = time.perf_counter()
+        self.trimmer.tick()
         return KeyframeUpdate(kf.key, cand.index, cand.t, self.latest(), kf, icp, loops,
                               (mid - start) * 1e3, (end - mid) * 1e3, len(self.graph.update_seconds),
                               len(self.graph.keys))
@@ -225,6 +229,13 @@ class GraphBackend:
             return self.reduced.poses(values)
         poses = dict(zip(self.graph.keys, self.graph.poses()))
         return poses if values is None else {k: as_array(values.atPose2(k)) for k in poses}
+
+    def keyframe_poses(self, keys: list[int]) -> np.ndarray:
+        """(K, 3) current iSAM2 poses (map) of keyframes ``keys`` (updated ones), read one by one (no full estimate)."""
+        if self.reduced is None:
+            return np.array([self.graph.pose(k) for k in keys]).reshape(-1, 3)
+        places = [self.reduced.place_of(k) for k in keys]
+        return np.array([compose(self.graph.pose(n), off) for n, off in places]).reshape(-1, 3)
 
     def latest(self) -> np.ndarray:
         """The newest keyframe's pose (map) after the last update."""

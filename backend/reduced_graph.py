@@ -16,9 +16,12 @@ keyframe spacing: driving on adds nodes, standing still does not) is the candida
 when its local cloud (k at ``predicted`` and its ``submap_keyframes`` predecessors at their estimates) registers on
 b's submap (:meth:`LoopCloser.register_to`: fitness, RMSE, uniqueness), the registration moves it
 less than ``max_correction`` / ``max_correction_angle`` from the prediction, and (b != a) the factor
-a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). Otherwise k becomes node n:
-with the standard wheel + ICP factors of ``OnlineBackend`` when k-1 is node n-1 itself, else on one
-factor a -> n = D. Loops are searched for new nodes only (the loop closer sees the nodes).
+a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). A refused k with a node near
+(mapped ground; not for a too-large correction, which is a loop to close) stays on the odometry
+chain: it is placed at a with offset D (covariance composed on), while the chain has run at most
+``chain_distance`` m / ``chain_angle`` rad since the last node or registered attachment. Otherwise k
+becomes node n: with the standard wheel + ICP factors of ``OnlineBackend`` when k-1 is node n-1
+itself, else on one factor a -> n = D. Loops are searched for new nodes only (the loop closer sees the nodes).
 Poses (x m, y m, yaw rad) in ``map``; increments in the frame of their first pose with 3 x 3
 covariances in that frame (the convention of ``PoseGraph.add_between``).
 """
@@ -40,10 +43,14 @@ from mmwave_slam.backend.keyframes import Keyframe
 from mmwave_slam.backend.kinematics import relative_pose, tangent_covariance, wrap_angle
 from mmwave_slam.backend.loop_closure import LoopRecord
 from mmwave_slam.backend.loop_verify import join_clouds
+from mmwave_slam.backend.spill_rows import SpillRows
 from mmwave_slam.frontend.icp import compose
 
 if TYPE_CHECKING:
     from mmwave_slam.backend.graph_backend import KeyframeInput, OnlineBackend
+
+
+PLACE_CHUNK = 1024   # keyframe places per scratch-file chunk: 32..64 KiB in RAM
 
 
 def invert(delta, cov) -> tuple[np.ndarray, np.ndarray]:
@@ -78,22 +85,58 @@ def compose_many(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
                             wrap_angle(poses[:, 2] + deltas[:, 2])])
 
 
+class PairFactors:
+    """Node pair (i, j), i < j < 2**32 -> (factor id, increment z (x, y, yaw) from i to j, its 3 x 3
+    covariance in i's frame) of the pair's one odometry factor: 13 float64 per pair in one array
+    (~0.2 kB a pair where a tuple of two arrays took ~0.5 kB); values read back are the ones stored."""
+
+    WIDTH = 13
+
+    def __init__(self):
+        self._slot: dict[int, int] = {}
+        self._rows = array("d")
+
+    def __len__(self) -> int:
+        return len(self._slot)
+
+    def get(self, i: int, j: int) -> tuple[int, np.ndarray, np.ndarray] | None:
+        slot = self._slot.get(i << 32 | j)
+        if slot is None:
+            return None
+        row = np.asarray(self._rows[self.WIDTH * slot: self.WIDTH * (slot + 1)])
+        return int(row[0]), row[1:4], row[4:].reshape(3, 3)
+
+    def put(self, i: int, j: int, fid: int, z, cov) -> None:
+        """Set (or replace) the pair's factor id, increment and covariance."""
+        if not 0 <= i < j < 2 ** 32:
+            raise ValueError(f"pair ({i}, {j}): need 0 <= i < j < 2**32")
+        row = [float(fid), *np.asarray(z, dtype=np.float64).ravel(), *np.asarray(cov, dtype=np.float64).ravel()]
+        if len(row) != self.WIDTH:
+            raise ValueError(f"pair ({i}, {j}): z must have 3 values and cov 3 x 3")
+        slot = self._slot.setdefault(i << 32 | j, len(self._slot))
+        if slot == len(self._rows) // self.WIDTH:
+            self._rows.extend(row)
+        else:
+            self._rows[self.WIDTH * slot: self.WIDTH * (slot + 1)] = array("d", row)
+
+
 class ReducedGraph:
     """Keyframes -> nodes or attachments of an :class:`OnlineBackend`'s graph (see the module doc).
 
     Graph keys and loop-closer keys are node ids 0, 1, ...; keyframe keys are the selector's.
     ``keyframe_xy(key)`` gives a keyframe's planar points once its ``xy`` was released (the
-    pipeline's scan store); per keyframe only a node id and an offset (32 bytes) are kept."""
+    pipeline's scan store); per keyframe only a node id and an offset (32 bytes) are kept, the newest
+    ``PLACE_CHUNK``..2x in RAM and older ones in a scratch file (:class:`SpillRows`)."""
 
     def __init__(self, online: "OnlineBackend", config: ReducedGraphConfig):
         self.online, self.config = online, config
         self.graph, self.loops = online.graph, online.loops
         self.node_keyframe = array("q")      # node id -> keyframe key
         self._node_travelled = array("d")    # node id -> its keyframe's wheel path length (m)
-        self._kf_node = array("q")           # keyframe key -> node id
-        self._kf_offset = array("d")         # keyframe key -> offset (x, y, yaw) in the node's frame
+        self._places = SpillRows(4, PLACE_CHUNK, "mmwave-places-")   # row = key: node id, offset (x, y, yaw) in its frame
         self._offset_cov = np.zeros((3, 3))  # covariance of the newest keyframe's offset
-        self._pairs: dict[tuple[int, int], tuple[int, np.ndarray, np.ndarray]] = {}  # (i<j) -> factor id, z, cov
+        self._chain_start = (0.0, 0.0)       # (travelled m, offset yaw rad) of the last verified placement
+        self._pairs = PairFactors()          # (i<j) -> factor id, z, cov of the pair's odometry factor
         self._window: deque[Keyframe] = deque(maxlen=self.loops.config.submap_keyframes + 1)
         self._query = np.zeros((0, 2))
         self.keyframe_xy: Callable[[int], np.ndarray] | None = None
@@ -110,9 +153,10 @@ class ReducedGraph:
         for kf in keyframes:
             out.node_keyframe.append(kf.key)
             out._node_travelled.append(kf.travelled)
-            out._kf_node.append(kf.key)
-        out._kf_offset.extend([0.0] * (3 * n))
+        out._places.extend(np.column_stack([np.arange(n, dtype=np.float64), np.zeros((n, 3))]))
         out._window.extend(keyframes[-out._window.maxlen:])
+        if keyframes:
+            out._chain_start = (keyframes[-1].travelled, 0.0)
         out.outcomes["adopted"] = n
         return out
 
@@ -120,17 +164,16 @@ class ReducedGraph:
 
     def add(self, item: "KeyframeInput") -> int | None:
         """Place one keyframe (keys in order 0, 1, ...); returns the new node id, or None when the
-        keyframe was attached. A keyframe without a finite wheel increment becomes a node on the
+        keyframe was attached (by registration, or on the odometry chain). A keyframe without a finite wheel increment becomes a node on the
         bridge factor (``graph.bridge_sigmas``; counted as ``bridged``)."""
         kf = item.keyframe
-        if kf.key != len(self._kf_node):
-            raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._kf_node)}")
+        if kf.key != len(self._places):
+            raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._places)}")
         self._window.append(kf)
         if kf.key == 0:
             self._query = self._local_cloud(kf.odom)
             return self._chain_node(item)
-        a = self._kf_node[-1]
-        d = np.asarray(self._kf_offset[-3:])
+        a, d = self.place_of(kf.key - 1)
         if item.wheel_delta is None or not np.all(np.isfinite(item.wheel_delta)):   # bad input: bridged node
             self.outcomes["bridged"] += 1
             guess = compose(self.graph.pose(a), d)
@@ -141,11 +184,16 @@ class ReducedGraph:
         pose_a = self.graph.pose(a)
         predicted = compose(pose_a, delta)
         self._query = self._local_cloud(predicted)
-        attached = self._attach(a, delta, cov, predicted, kf.travelled)
+        attached, chainable = self._attach(a, delta, cov, predicted, kf.travelled)
         if attached is not None:
             node, offset, offset_cov = attached
             self._place(node, offset, offset_cov)
+            self._chain_start = (kf.travelled, float(offset[2]))
             self.outcomes["attached"] += 1
+            return None
+        if chainable and self._chain_allows(kf.travelled, delta):
+            self._place(a, delta, cov)
+            self.outcomes["chained"] += 1
             return None
         if a == len(self.node_keyframe) - 1 and self.node_keyframe[a] == kf.key - 1:
             return self._chain_node(item)
@@ -170,21 +218,27 @@ class ReducedGraph:
             node_poses = self.graph.poses()
         else:
             node_poses = np.asarray(gtsam.utilities.extractPose2(values), dtype=np.float64).reshape(-1, 3)
-        nodes = np.frombuffer(self._kf_node, dtype=np.int64)
-        out = compose_many(node_poses[nodes], np.frombuffer(self._kf_offset, dtype=np.float64).reshape(-1, 3))
+        places = self._places.array()
+        out = compose_many(node_poses[places[:, 0].astype(np.int64)], places[:, 1:])
         return dict(enumerate(out))
 
     def latest(self) -> np.ndarray:
         """The newest keyframe's pose (map) from the current estimate."""
-        return compose(self.graph.pose(self._kf_node[-1]), np.asarray(self._kf_offset[-3:]))
+        return compose(*self._pose_of(len(self._places) - 1))
 
     def node_poses(self, poses: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         """Keyframe poses (key -> pose) -> the graph's node poses (node id -> its keyframe's pose)."""
         return {n: poses[k] for n, k in enumerate(self.node_keyframe) if k in poses}
 
     def place_of(self, key: int) -> tuple[int, np.ndarray]:
-        """(node id, offset (x, y, yaw) in the node's frame) of keyframe ``key``."""
-        return int(self._kf_node[key]), np.asarray(self._kf_offset[3 * key: 3 * key + 3])
+        """(node id, offset (x, y, yaw) in the node's frame) of keyframe ``key`` (an old key reads
+        the scratch file; the newest ``PLACE_CHUNK`` are in RAM)."""
+        row = self._places.row(key)
+        return int(row[0]), row[1:]
+
+    def _pose_of(self, key: int) -> tuple[np.ndarray, np.ndarray]:
+        node, offset = self.place_of(key)
+        return self.graph.pose(node), offset
 
     # --- internals ---------------------------------------------------------------------------
 
@@ -198,8 +252,22 @@ class ReducedGraph:
             return icp.delta, icp.covariance
         return item.wheel_delta, item.wheel_covariance
 
-    def _attach(self, a: int, delta, cov, predicted, travelled: float) -> tuple[int, np.ndarray, np.ndarray] | None:
-        """The node, offset and offset covariance the keyframe attaches to, or None (reason counted)."""
+    def _chain_allows(self, travelled: float, delta) -> bool:
+        """Whether a keyframe refused by every near node may stay on the odometry chain from the
+        previous keyframe's node (offset ``delta``): its path since the last verified placement (a
+        node, or an attachment by registration) is at most ``chain_distance`` m and ``chain_angle``
+        rad (yaw of the offset against the one placed then)."""
+        cfg = self.config
+        t0, yaw0 = self._chain_start
+        return (cfg.chain_distance > 0 and travelled - t0 <= cfg.chain_distance
+                and abs(wrap_angle(float(delta[2]) - yaw0)) <= cfg.chain_angle)
+
+    def _attach(self, a: int, delta, cov, predicted,
+                travelled: float) -> tuple[tuple[int, np.ndarray, np.ndarray] | None, bool]:
+        """(The node, offset and offset covariance the keyframe attaches to, or None (reason counted);
+        whether a refused keyframe may stay on the odometry chain: a node was near the prediction
+        (mapped ground) and the registration did not find the graph off by more than ``max_correction``
+        there (that is a loop still to close: the keyframe becomes a node the loop closer sees))."""
         cfg = self.config
         poses = self.graph.poses()
         dist = np.hypot(poses[:, 0] - predicted[0], poses[:, 1] - predicted[1])
@@ -209,24 +277,24 @@ class ReducedGraph:
                         (dist <= cfg.merge_distance) & (turn <= cfg.merge_angle))
         if not near.any():
             self.outcomes["no_node_near"] += 1
-            return None
+            return None, False
         b = int(np.argmin(np.where(near, dist, np.inf)))
         guess = relative_pose(poses[b], predicted)
         reason, r, cov_r, _, _ = self.loops.register_to(b, self._query, guess)
         if reason != "accepted":
             self.outcomes[f"refused_{reason}"] += 1
-            return None
+            return None, True
         corr = r - guess
         if np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(wrap_angle(corr[2])) > cfg.max_correction_angle:
             self.outcomes["refused_correction"] += 1
-            return None
+            return None, False
         if b != a:
             z, cz = compose_with_covariance(delta, cov, *invert(r, cov_r))
             z[2] = wrap_angle(z[2])
             if not self._edge(a, b, z, cz):
                 self.outcomes["refused_inconsistent"] += 1
-                return None
-        return b, r, cov_r
+                return None, True
+        return (b, r, cov_r), True
 
     def _edge(self, a: int, b: int, z, cov) -> bool:
         """Add the factor a -> b, or fuse it into the one already between the pair (replaced in
@@ -234,7 +302,7 @@ class ReducedGraph:
         i, j = (a, b) if a < b else (b, a)
         if a > b:
             z, cov = invert(z, cov)
-        old = self._pairs.get((i, j))
+        old = self._pairs.get(i, j)
         if old is not None:
             z, cov, chi2 = fuse(old[1], old[2], z, cov)
             if chi2 > self.config.fuse_chi2:
@@ -246,7 +314,7 @@ class ReducedGraph:
         except (GraphUpdateError, ValueError):   # refused or rolled back: the old factor is active again
             self.graph.discard_pending()
             return False
-        self._pairs[(i, j)] = (fid, z, cov)
+        self._pairs.put(i, j, fid, z, cov)
         self.outcomes["fused" if old is not None else "edges"] += 1
         return True
 
@@ -263,7 +331,7 @@ class ReducedGraph:
             graph.add_pose(node.key, guess)
             fid = graph.add_between(a, node.key, delta, cov, "odometry")
             graph.update()
-            self._pairs[(a, node.key)] = (fid, delta, cov)
+            self._pairs.put(a, node.key, fid, delta, cov)
         except (GraphUpdateError, ValueError):   # refused or rolled back: enter on the weak bridge factor
             graph.discard_pending()
             graph.add_pose(node.key, guess)
@@ -283,12 +351,12 @@ class ReducedGraph:
         self.node_keyframe.append(kf.key)
         self._node_travelled.append(kf.travelled)
         self._place(node.key, np.zeros(3), np.zeros((3, 3)))
+        self._chain_start = (kf.travelled, 0.0)
         self.outcomes["node"] += 1
         return node.key
 
     def _place(self, node: int, offset: np.ndarray, cov: np.ndarray) -> None:
-        self._kf_node.append(node)
-        self._kf_offset.extend(float(v) for v in offset)
+        self._places.append([node, *(float(v) for v in offset)])
         self._offset_cov = np.asarray(cov, dtype=np.float64)
 
     def xy(self, key: int) -> np.ndarray:

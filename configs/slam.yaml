@@ -237,6 +237,18 @@ backend:
     max_correction: 0.1
     max_correction_angle: 0.05
     fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
+    # A keyframe in mapped ground (a node within merge range) whose attachment is refused (not for a
+    # too-large correction: a loop to close) stays on the odometry chain from the previous keyframe's node
+    # (offset = the composed ICP/wheel increment and its covariance) until the chain has run chain_distance
+    # m / turned chain_angle rad since the last node or verified attachment; then (or in unmapped ground)
+    # it becomes a node as before. 30-minute run: 1071 nodes instead of 1226, ATE 0.042 m instead of 0.050
+    # (docs/performance.md "Reduced graph: odometry chain, allocator"); 0 = every refused keyframe a node.
+    chain_distance: 1.0
+    chain_angle: 0.5
+  memory:
+    # glibc keeps freed chunks resident; malloc_trim(0) every N keyframes returns their whole pages to
+    # the OS (no-op without glibc; 0 = never). docs/performance.md "Reduced graph: odometry chain, allocator".
+    trim_every_keyframes: 100
 frontend:
   merge:
     # Radar frames collected per merged scan, s: the thesis's pointcloud_to_laserscan scan_time 0.1 s.
@@ -283,6 +295,16 @@ frontend:
     # pose is kept (better on the thesis corridor; with false, corridor aliasing let a 3.2 m-wrong
     # scan-context loop through: tests/test_loop_closure.py); the lidar profile uses false.
     fuse_with_wheels: true
+    # Re-place the local map's scans at the backend's optimized keyframe poses (frontend/local_map.py,
+    # backend/pipeline.py; docs/frontend.md "Why the ICP over-rotates turns"): the poses right after
+    # keyframe n - replace_delay are applied when keyframe n is added (the pipeline uses at least
+    # pipeline.keyframe_lag, so inline and worker runs agree). A rebuild keeps only the newest
+    # replace_scans scans and happens when one moves by > replace_min_shift (m). Measured, 200 s corridor
+    # seeds 1-5, keyframe ATE mean 0.0455 -> 0.0529 m (delay 3): off for the radar.
+    replace_map: false
+    replace_delay: 3
+    replace_scans: 100
+    replace_min_shift: 0.005
   doppler:
     # Doppler ego-velocity and moving-point rejection (frontend/doppler.py; docs/frontend.md
     # "Doppler ego-velocity"). Model: a static point's radial velocity is v_r = -(d . v_sensor),

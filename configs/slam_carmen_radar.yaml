@@ -233,6 +233,10 @@ backend:
     max_correction: 0.1
     max_correction_angle: 0.05
     fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
+    chain_distance: 1.0        # as slam.yaml (the odometry chain of a refused keyframe in mapped ground)
+    chain_angle: 0.5
+  memory:
+    trim_every_keyframes: 100  # as slam.yaml: malloc_trim(0) every 100 keyframes (glibc)
 frontend:
   merge:
     # Radar frames collected per merged scan, s: the thesis's pointcloud_to_laserscan scan_time 0.1 s.
@@ -279,6 +283,16 @@ frontend:
     # pose is kept (better on the thesis corridor; with false, corridor aliasing let a 3.2 m-wrong
     # scan-context loop through: tests/test_loop_closure.py); the lidar profile uses false.
     fuse_with_wheels: true
+    # Re-place the local map's scans at the backend's optimized keyframe poses (frontend/local_map.py,
+    # backend/pipeline.py; docs/frontend.md "Why the ICP over-rotates turns"): the poses right after
+    # keyframe n - replace_delay are applied when keyframe n is added (the pipeline uses at least
+    # pipeline.keyframe_lag, so inline and worker runs agree). A rebuild keeps only the newest
+    # replace_scans scans and happens when one moves by > replace_min_shift (m). Measured, 200 s corridor
+    # seeds 1-5, keyframe ATE mean 0.0455 -> 0.0529 m (delay 3): off for the radar.
+    replace_map: false
+    replace_delay: 3
+    replace_scans: 100
+    replace_min_shift: 0.005
   doppler:
     # Doppler ego-velocity and moving-point rejection (frontend/doppler.py; docs/frontend.md
     # "Doppler ego-velocity"). Model: a static point's radial velocity is v_r = -(d . v_sensor),
