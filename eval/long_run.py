@@ -37,6 +37,7 @@ import numpy as np
 import psutil
 
 from mmwave_slam.configs.robot import Robot, load_robot
+from mmwave_slam.backend.spill_rows import SpillRows
 from mmwave_slam.eval import trajectory as tr
 from mmwave_slam.eval.slam_config import SlamConfig, load_slam_config
 from mmwave_slam.io.events import GroundTruthPose
@@ -157,7 +158,7 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
              "window": np.append(np.arange(window_s, dur - 1e-9, window_s), dur)}
     marks = {k: [] for k in edges}           # (rss, peak) at each edge crossing
     rss_start = _rss_mib()
-    gt = array("d")                # ground truth t, x, y, yaw per pose event
+    gt = SpillRows(4, prefix="mmwave-gt-")   # ground truth t, x, y, yaw per pose event (on disk: not our RSS)
     probes: list[dict] = []
     todo = sorted(float(t) for t in probe_at)
     wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -170,7 +171,7 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
             while len(marks[k]) < len(e) and ev.t >= e[len(marks[k])]:
                 marks[k].append((_rss_mib(), _peak_mib()))
         if isinstance(ev, GroundTruthPose):
-            gt.extend((ev.t, ev.x, ev.y, ev.yaw))
+            gt.append((ev.t, ev.x, ev.y, ev.yaw))
         pipe.process(ev)
     final = pipe.finish()
     while todo:
@@ -187,7 +188,7 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
     graph_ms = np.array([u.graph_ms for u in pipe.updates])
     loop_ms = np.array([u.loop_ms for u in pipe.updates])
     loop_t = np.array([u.t for u in pipe.updates for r in u.loops if r.reason == "accepted"])
-    err_final, err_online, err_t = _ate_errors(pipe, final, np.array(gt).reshape(-1, 4))
+    err_final, err_online, err_t = _ate_errors(pipe, final, gt.array())
     rows = {}
     for k, e in edges.items():
         lo = np.concatenate([[0.0], e[:-1]])
