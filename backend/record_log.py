@@ -109,6 +109,11 @@ class _Log(Generic[T]):
             i = index - self._n_rows
             return self._objects[i] if 0 <= i < len(self._objects) else None
 
+    def held(self) -> list[T]:
+        """The items still held as objects (the newest, not compacted), oldest first; never builds one."""
+        with self._lock:
+            return list(self._objects)
+
     @property
     def nbytes(self) -> int:
         """Bytes of the compacted rows held in RAM (the scratch file's are not)."""

@@ -263,8 +263,8 @@ def _composition(run: SimulatedRun | Log, pipe, smap: SlamMap, n_events: int) ->
     seen: set = set()
     held = run.events if isinstance(run, SimulatedRun) else []
     return {"sim_events": array_bytes(held, seen=seen) / MIB,
-            "keyframe_scans": array_bytes([u.keyframe for u in pipe.updates], seen=seen) / MIB,
-            "candidate_scans": array_bytes(pipe.frontend.candidates, seen=seen) / MIB,
+            "keyframe_scans": array_bytes([u.keyframe for u in pipe.updates.held()], seen=seen) / MIB,
+            "candidate_scans": array_bytes(pipe.frontend.candidates.held(), seen=seen) / MIB,
             "frame_records": pipe.frontend.frames.nbytes() / MIB,
             "map_grid": array_bytes([vars(smap.grid)], seen=seen) / MIB,
             "place_descriptors": array_bytes([pipe.backend.loops.places._desc, pipe.backend.loops.places._ring],

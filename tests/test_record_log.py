@@ -58,6 +58,7 @@ def test_candidates_round_trip():
     for a, b in zip(cands, log):
         _same(a, b)
     assert log[-1] is cands[-1] and log.recent(299) is cands[-1] and log.recent(3) is None
+    assert log.held() == cands[-5:] and all(a is b for a, b in zip(log.held(), cands[-5:]))   # never rebuilt
     assert [c.index for c in log[10:13]] == [10, 11, 12]
     with pytest.raises(IndexError):
         log[300]
