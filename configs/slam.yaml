@@ -217,9 +217,9 @@ backend:
     # On by default with a budget: the full graph (every keyframe a node, the same bytes as enabled: false)
     # until it holds full_graph_nodes nodes, then keyframes attach. 1000 = 2.7 round trips of the 200 s
     # corridor: the 200 s corridor (372 keyframes) and the 120 s demo never reach it; the 30-minute
-    # repeated route then holds 1177 nodes instead of 3446, RSS growth over its last 10 min 11 MiB against
-    # 37 MiB over minutes 5-15, ATE <= 0.047 m per 5-minute window (full graph 0.023-0.027 m; from the
-    # first keyframe, full_graph_nodes: 0, 0.044-0.051 m). docs/performance.md "Bounded memory".
+    # repeated route then holds 1071 nodes instead of 3446 (with the odometry chain below), RSS 290 -> 294 MiB
+    # over minutes 10-30, final ATE 0.032-0.048 m per 5-minute window. docs/performance.md "Bounded memory",
+    # "Memory over 60 minutes".
     enabled: true
     full_graph_nodes: 1000
     # A node on the route (one every 0.2 m) is within 0.1 m along it of a revisiting keyframe; 0.3 m /
