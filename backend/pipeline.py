@@ -13,9 +13,7 @@ runs, in keyframe order; the frontend never reads the graph). A keyframe's updat
 (returned by ``process``, given to listeners) at that join instead of on its own frame. Listeners
 (``on_keyframe``, ``on_poses_changed``) let the map follow the graph without this stage importing
 ``mapping``. With ``frontend.icp.replace_map`` the ICP's local map is re-placed at the backend's
-keyframe poses, read right after keyframe n - D's update and applied when keyframe n is added
-(D = max(``replace_delay``, lag): the same point of the candidate stream inline and on the worker).
-Poses are (x m, y m, yaw rad) in ``map``
+keyframe poses (``backend/map_feedback.py``). Poses are (x m, y m, yaw rad) in ``map``
 (the first keyframe's odometry pose fixes the gauge); times in s; latencies in ms.
 """
 
@@ -36,6 +34,7 @@ from mmwave_slam.backend.config import BackendConfig
 from mmwave_slam.backend.frontend_chain import FRONTEND_STAGES, FrontendChain
 from mmwave_slam.backend.graph_backend import MAX_ERRORS_KEPT, GraphBackend, KeyframeInput, KeyframeUpdate
 from mmwave_slam.backend.keyframe_store import ScanStore
+from mmwave_slam.backend.map_feedback import MapFeedback
 from mmwave_slam.backend.keyframes import Keyframe, planar_xy
 from mmwave_slam.backend.record_log import CandidateLog, UpdateLog
 from mmwave_slam.backend.kinematics import relative_pose
@@ -109,11 +108,8 @@ class SlamPipeline:
         self.store = ScanStore(cache=config.pipeline.scan_cache)
         self._keyframe_candidate = array("q")     # keyframe key (0, 1, ...) -> candidate index (-1: none)
         self.backend.set_scan_source(lambda key: planar_xy(self.keyframe_scan(key)))
-        icp = config.frontend.icp
-        #: keyframes from a backend estimate to its use by the ICP's local map (None: not fed back)
-        self.map_delay = max(icp.replace_delay, self.lag) if icp.replace_map else None
-        self._recent_keyframes: deque[tuple[int, float]] = deque()  # (key, t) of keyframes the local map may hold
-        self._estimates: dict[int, tuple[list[float], np.ndarray]] = {}  # key -> (times, poses) right after it
+        #: the backend's poses fed back to the ICP's local map (None: ``frontend.icp.replace_map`` off)
+        self.map_feedback = MapFeedback.of(config, self.frontend, self.backend, self.lag)
 
     # --- feeding -----------------------------------------------------------------------------
 
@@ -261,7 +257,8 @@ class SlamPipeline:
             if key >= len(m):
                 m.extend([-1] * (key + 1 - len(m)))
             m[key] = cand.index
-            lag, near = self.lag, self._map_keyframes(key, cand.t)
+            fb = self.map_feedback
+            lag, near = self.lag, (fb.near(key, cand.t) if fb is not None else None)
             if lag == 0:
                 try:
                     upd = self.backend.update(item, cand)
@@ -269,7 +266,8 @@ class SlamPipeline:
                     self._error("backend", f"candidate {cand.index}", exc)
                     continue
                 start = time.perf_counter()
-                self._keep_estimate(upd.key, self._estimate(near))
+                if fb is not None:
+                    fb.keep(upd.key, fb.estimate(near))
                 estimate_ms = (time.perf_counter() - start) * 1e3
                 self._book(self._frame_of(cand), {"graph": upd.graph_ms + estimate_ms, "loop": upd.loop_ms})
                 out += self._apply(upd)
@@ -286,47 +284,15 @@ class SlamPipeline:
             self._book(self._frame_of(cand), {"graph": graph_ms + (time.perf_counter() - start) * 1e3})
         return out
 
-    def _map_keyframes(self, key: int, t: float) -> list[tuple[int, float]] | None:
-        """(key, t) of the keyframes (this one included) whose scans the ICP's local map still holds,
-        when the map is fed back (``frontend.icp.replace_map``), else None. Frame path."""
-        if self.map_delay is None:
-            return None
-        recent, times = self._recent_keyframes, self.frontend.icp.local_map.times
-        recent.append((key, t))
-        while recent and (not times or recent[0][1] < times[0]):
-            recent.popleft()
-        return list(recent)
-
-    def _estimate(self, near: list[tuple[int, float]] | None) -> tuple[list[float], np.ndarray] | None:
-        """(times, poses (K, 3) map) of the keyframes ``near`` from the backend's current estimate (None
-        when it cannot be read): run right after a keyframe's update by the thread that ran it."""
-        if not near:
-            return None
-        try:
-            return [t for _, t in near], self.backend.keyframe_poses([k for k, _ in near])
-        except Exception:  # noqa: BLE001 - e.g. a key lost with a failed update: no feedback this time
-            return None
-
-    def _keep_estimate(self, key: int, est) -> None:
-        """Frame path: hold the estimate made right after keyframe ``key``'s update until its use."""
-        if est is not None:
-            self._estimates[key] = est
-
     def _feed_map(self, key: int, cand: Candidate) -> None:
-        """Keyframe ``key`` was added (its candidate registered): re-place the ICP's local map at the
-        estimate right after keyframe ``key - map_delay`` (docs/frontend.md "Why the ICP over-rotates
-        turns"); the same point of the candidate stream inline and on the worker (delay >= lag)."""
-        if self.map_delay is None:
-            return
-        est = self._estimates.pop(key - self.map_delay, None)
-        for old in [k for k in self._estimates if k < key - self.map_delay]:
-            del self._estimates[old]
-        if est is None:
+        """Keyframe ``key`` was added: the feedback's re-placement of the ICP's local map, if any (timed
+        as ICP on the candidate's frame; an error keeps the map as it is)."""
+        if self.map_feedback is None:
             return
         start = time.perf_counter()
         try:
-            self.frontend.counts["icp_map_rebuilds"] += int(self.frontend.icp.replace_map(*est))
-        except Exception as exc:  # noqa: BLE001 - keep the map as it is
+            self.frontend.counts["icp_map_rebuilds"] += int(self.map_feedback.feed(key))
+        except Exception as exc:  # noqa: BLE001
             self._error("frontend", "local map", exc)
         self._book(self._frame_of(cand), {"icp": (time.perf_counter() - start) * 1e3})
 
@@ -340,7 +306,8 @@ class SlamPipeline:
             except Exception as exc:  # noqa: BLE001 - same accounting as the synchronous path
                 self._error("backend", f"candidate {cand.index}", exc)
                 continue
-            self._keep_estimate(upd.key, est)
+            if self.map_feedback is not None:
+                self.map_feedback.keep(upd.key, est)
             out += self._apply(upd, poses)
         return out
 
@@ -350,7 +317,7 @@ class SlamPipeline:
         counted here in the same keyframe order as on delivery), the poses right after it (what the
         synchronous run would notify). None otherwise: a snapshot costs a full iSAM2 estimate."""
         upd = self.backend.update(item, cand)
-        est = self._estimate(near)
+        est = self.map_feedback.estimate(near) if self.map_feedback is not None else None
         due = self._redraw_due(upd, self._worker_since_redraw + 1)
         self._worker_since_redraw = 0 if due else self._worker_since_redraw + 1
         return upd, (self.backend.poses() if snapshot and due else None), est

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mmwave_slam.frontend.geometry import relative_pose, se2, transform_xy
 from mmwave_slam.frontend.icp import compose
@@ -90,3 +91,28 @@ def test_a_map_that_does_not_remember_is_the_plain_voxel_map():
         plain.update(points, pose, float(i))
     assert plain.times == [] and not plain.replace([0.0], poses[:1] + 1.0)
     np.testing.assert_array_equal(_cloud(plain), _cloud(_built(scans, poses)))
+
+
+def test_map_feedback_applies_the_estimate_made_delay_keyframes_earlier():
+    """MapFeedback: the estimate kept after keyframe k is used when keyframe k + delay is added, once;
+    older ones are dropped; keyframes the local map no longer holds are not asked for."""
+    from types import SimpleNamespace
+
+    from mmwave_slam.backend.map_feedback import MapFeedback
+
+    calls = []
+    icp = SimpleNamespace(local_map=SimpleNamespace(times=[]),
+                          replace_map=lambda times, poses: calls.append((list(times), poses.copy())) or True)
+    backend = SimpleNamespace(keyframe_poses=lambda keys: np.array([[k, 0.0, 0.0] for k in keys], dtype=float))
+    fb = MapFeedback(SimpleNamespace(icp=icp), backend, delay=2)
+    with pytest.raises(ValueError):
+        MapFeedback(SimpleNamespace(icp=icp), backend, delay=-1)
+    for key in range(5):
+        icp.local_map.times = [float(k) for k in range(max(0, key - 1), key + 1)]   # holds the last 2
+        near = fb.near(key, float(key))
+        assert [k for k, _ in near] == list(range(max(0, key - 1), key + 1))
+        assert fb.feed(key) == (key >= 2)
+        fb.keep(key, fb.estimate(near))
+    assert [c[0] for c in calls] == [[0.0], [0.0, 1.0], [1.0, 2.0]]     # made after keys 0, 1, 2
+    np.testing.assert_array_equal(calls[-1][1][:, 0], [1.0, 2.0])
+    assert fb.estimate([]) is None and not fb.feed(99)                  # nothing kept for 97
