@@ -79,14 +79,19 @@ def test_live_records_exactly_what_the_sensors_sent(tmp_path):
     wheels = [e for e in events if isinstance(e, WheelSpeeds)]
     assert len(hil.sent_wheels) == len(hil.run.of_type(WheelSpeeds))
     # a virtual bus only delivers to buses already open: ticks before the runner's bus opened are gone
-    sent = [(w, e) for w, e in hil.sent_wheels if w > wheels[0].t - 0.005]
+    # the first recorded tick is the sent one nearest its stamp among those with its values (the stamp is
+    # the host clock smoothed, up to tens of ms off under load: a cut by time alone miscounts the start)
+    def _same(want, got):
+        return abs(got.left - want.left) <= RPM_QUANTUM / 2 + 1e-12 and abs(got.right - want.right) <= RPM_QUANTUM / 2 + 1e-12
+    first = min((i for i, (_, e) in enumerate(hil.sent_wheels) if _same(e, wheels[0])),
+                key=lambda i: abs(hil.sent_wheels[i][0] - wheels[0].t))
+    sent = hil.sent_wheels[first:]
     # the runner was up within 1 s (50 ticks); on an idle host it takes < 0.2 s, with both cores busy ~0.4 s
     assert len(sent) >= len(hil.sent_wheels) - 50
     assert len(sent) - 1 <= len(wheels) <= len(sent)
     for (wall, want), got in zip(sent, wheels):
         assert abs(got.t - wall) < 0.05
-        assert abs(got.left - want.left) <= RPM_QUANTUM / 2 + 1e-12
-        assert abs(got.right - want.right) <= RPM_QUANTUM / 2 + 1e-12
+        assert _same(want, got)
     assert (tmp_path / "run" / "can.log").stat().st_size > 0
 
 
