@@ -38,11 +38,12 @@ import numpy as np
 
 from mmwave_slam.backend.candidates import compose_with_covariance
 from mmwave_slam.backend.config import ReducedGraphConfig
-from mmwave_slam.backend.graph import GraphUpdateError, pose2
+from mmwave_slam.backend.graph import GraphUpdateError
 from mmwave_slam.backend.keyframes import Keyframe
-from mmwave_slam.backend.kinematics import relative_pose, tangent_covariance, wrap_angle
+from mmwave_slam.backend.kinematics import relative_pose, wrap_angle
 from mmwave_slam.backend.loop_closure import LoopRecord
 from mmwave_slam.backend.loop_verify import join_clouds
+from mmwave_slam.backend.pair_factors import PairFactors, compose_many, fuse, invert
 from mmwave_slam.backend.spill_rows import SpillRows
 from mmwave_slam.frontend.icp import compose
 
@@ -51,73 +52,6 @@ if TYPE_CHECKING:
 
 
 PLACE_CHUNK = 1024   # keyframe places per scratch-file chunk: 32..64 KiB in RAM
-
-
-def invert(delta, cov) -> tuple[np.ndarray, np.ndarray]:
-    """Pose j in frame i (``delta``, covariance in frame i) -> pose i in frame j, covariance in frame j."""
-    x, y, th = (float(v) for v in delta)
-    c, s = np.cos(th), np.sin(th)
-    inv = np.array([-c * x - s * y, s * x - c * y, -th])
-    jac = np.array([[-c, -s, inv[1]], [s, -c, -inv[0]], [0.0, 0.0, -1.0]])
-    return inv, jac @ np.asarray(cov) @ jac.T
-
-
-def fuse(z1, c1, z2, c2) -> tuple[np.ndarray, np.ndarray, float]:
-    """Information-weighted fusion of two measurements of the same increment (covariances in the
-    frame of its start): the fused increment, its covariance, and the chi2 (3 dof) between the two.
-    Done in gtsam's tangent at ``z1`` (``z = z1 * Expmap(xi)``)."""
-    t1, t2 = tangent_covariance(z1, c1), tangent_covariance(z2, c2)
-    xi = np.asarray(gtsam.Pose2.Logmap(pose2(z1).between(pose2(z2))))
-    i1, i2 = np.linalg.inv(t1), np.linalg.inv(t2)
-    cf = np.linalg.inv(i1 + i2)
-    zf = pose2(z1).compose(gtsam.Pose2.Expmap(cf @ i2 @ xi))
-    out = np.array([zf.x(), zf.y(), zf.theta()])
-    chi2 = float(xi @ np.linalg.solve(t1 + t2, xi))
-    cf = 0.5 * (cf + cf.T)
-    return out, tangent_covariance([0.0, 0.0, -out[2]], cf), chi2
-
-
-def compose_many(poses: np.ndarray, deltas: np.ndarray) -> np.ndarray:
-    """Poses (N, 3) each moved by its delta (N, 3, in the pose's frame); yaw wrapped."""
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    return np.column_stack([poses[:, 0] + c * deltas[:, 0] - s * deltas[:, 1],
-                            poses[:, 1] + s * deltas[:, 0] + c * deltas[:, 1],
-                            wrap_angle(poses[:, 2] + deltas[:, 2])])
-
-
-class PairFactors:
-    """Node pair (i, j), i < j < 2**32 -> (factor id, increment z (x, y, yaw) from i to j, its 3 x 3
-    covariance in i's frame) of the pair's one odometry factor: 13 float64 per pair in one array
-    (~0.2 kB a pair where a tuple of two arrays took ~0.5 kB); values read back are the ones stored."""
-
-    WIDTH = 13
-
-    def __init__(self):
-        self._slot: dict[int, int] = {}
-        self._rows = array("d")
-
-    def __len__(self) -> int:
-        return len(self._slot)
-
-    def get(self, i: int, j: int) -> tuple[int, np.ndarray, np.ndarray] | None:
-        slot = self._slot.get(i << 32 | j)
-        if slot is None:
-            return None
-        row = np.asarray(self._rows[self.WIDTH * slot: self.WIDTH * (slot + 1)])
-        return int(row[0]), row[1:4], row[4:].reshape(3, 3)
-
-    def put(self, i: int, j: int, fid: int, z, cov) -> None:
-        """Set (or replace) the pair's factor id, increment and covariance."""
-        if not 0 <= i < j < 2 ** 32:
-            raise ValueError(f"pair ({i}, {j}): need 0 <= i < j < 2**32")
-        row = [float(fid), *np.asarray(z, dtype=np.float64).ravel(), *np.asarray(cov, dtype=np.float64).ravel()]
-        if len(row) != self.WIDTH:
-            raise ValueError(f"pair ({i}, {j}): z must have 3 values and cov 3 x 3")
-        slot = self._slot.setdefault(i << 32 | j, len(self._slot))
-        if slot == len(self._rows) // self.WIDTH:
-            self._rows.extend(row)
-        else:
-            self._rows[self.WIDTH * slot: self.WIDTH * (slot + 1)] = array("d", row)
 
 
 class ReducedGraph:
@@ -137,6 +71,8 @@ class ReducedGraph:
         self._offset_cov = np.zeros((3, 3))  # covariance of the newest keyframe's offset
         self._chain_start = (0.0, 0.0)       # (travelled m, offset yaw rad) of the last verified placement
         self._pairs = PairFactors()          # (i<j) -> factor id, z, cov of the pair's odometry factor
+        self._loop_pairs = PairFactors()     # (i<j) -> the same of the pair's correction loop
+        self._new_loops: list[LoopRecord] = []   # correction loops tried for the newest keyframe
         self._window: deque[Keyframe] = deque(maxlen=self.loops.config.submap_keyframes + 1)
         self._query = np.zeros((0, 2))
         self.keyframe_xy: Callable[[int], np.ndarray] | None = None
@@ -170,6 +106,7 @@ class ReducedGraph:
         if kf.key != len(self._places):
             raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._places)}")
         self._window.append(kf)
+        self._new_loops = []
         if kf.key == 0:
             self._query = self._local_cloud(kf.odom)
             return self._chain_node(item)
@@ -200,8 +137,10 @@ class ReducedGraph:
         return self._edge_node(kf, a, delta, cov, compose(pose_a, delta))
 
     def search(self, node: int | None) -> list[LoopRecord]:
-        """Loop search for a node just added (nothing for an attached keyframe)."""
-        return [] if node is None else self.loops.search(node, query_xy=self._query)
+        """The newest keyframe's correction loops (already in the graph or refused), and the loop
+        search for a node just added (none for an attached keyframe)."""
+        found = [] if node is None else self.loops.search(node, query_xy=self._query)
+        return self._new_loops + found
 
     # --- reading -----------------------------------------------------------------------------
 
@@ -266,8 +205,8 @@ class ReducedGraph:
                 travelled: float) -> tuple[tuple[int, np.ndarray, np.ndarray] | None, bool]:
         """(The node, offset and offset covariance the keyframe attaches to, or None (reason counted);
         whether a refused keyframe may stay on the odometry chain: a node was near the prediction
-        (mapped ground) and the registration did not find the graph off by more than ``max_correction``
-        there (that is a loop still to close: the keyframe becomes a node the loop closer sees))."""
+        (mapped ground) and, when the registration found the graph off by more than ``max_correction``
+        there, it was refused as a loop (:meth:`_correction_loop`), not for b = a (no pair to tie))."""
         cfg = self.config
         poses = self.graph.poses()
         dist = np.hypot(poses[:, 0] - predicted[0], poses[:, 1] - predicted[1])
@@ -280,21 +219,55 @@ class ReducedGraph:
             return None, False
         b = int(np.argmin(np.where(near, dist, np.inf)))
         guess = relative_pose(poses[b], predicted)
-        reason, r, cov_r, _, _ = self.loops.register_to(b, self._query, guess)
+        reason, r, cov_r, fitness, rmse = self.loops.register_to(b, self._query, guess)
         if reason != "accepted":
             self.outcomes[f"refused_{reason}"] += 1
             return None, True
         corr = r - guess
-        if np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(wrap_angle(corr[2])) > cfg.max_correction_angle:
-            self.outcomes["refused_correction"] += 1
-            return None, False
+        large = np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(wrap_angle(corr[2])) > cfg.max_correction_angle
         if b != a:
             z, cz = compose_with_covariance(delta, cov, *invert(r, cov_r))
             z[2] = wrap_angle(z[2])
-            if not self._edge(a, b, z, cz):
+            if large:
+                if not self._correction_loop(a, b, z, cz, fitness, rmse):
+                    return None, True
+            elif not self._edge(a, b, z, cz):
                 self.outcomes["refused_inconsistent"] += 1
                 return None, True
+        elif large:
+            self.outcomes["refused_correction"] += 1
+            return None, False
         return (b, r, cov_r), True
+
+    def _correction_loop(self, a: int, b: int, z, cov, fitness: float, rmse: float) -> bool:
+        """An accepted registration on node b that moves the keyframe beyond ``max_correction``: the
+        factor a -> b = ``z`` (= D (+) r^-1, covariance ``cov`` in a's frame) enters as a loop through
+        :meth:`LoopCloser.insert` (robust kernel, removed again above ``residual_chi2``), fused with the
+        pair's earlier correction loop when the two agree (``fuse_chi2``; the old factor leaves iSAM2),
+        so a pair holds at most one. True when it stays in the graph (outcome ``correction_loop`` /
+        ``correction_fused``); else the pair keeps its old loop (outcome ``refused_correction``)."""
+        i, j = (a, b) if a < b else (b, a)
+        if a > b:
+            z, cov = invert(z, cov)
+        old = self._loop_pairs.get(i, j)
+        if old is not None:
+            z, cov, chi2 = fuse(old[1], old[2], z, cov)
+            if chi2 > self.config.fuse_chi2:
+                self.outcomes["refused_correction"] += 1
+                return False
+            self.graph.remove_factor(old[0])
+        rec = self.loops.insert(LoopRecord(j, i, "attachment", "accepted", z, cov, fitness, rmse))
+        self.loops.records.append(rec)
+        self._new_loops.append(rec)
+        if rec.accepted:
+            self._loop_pairs.put(i, j, rec.factor_id, z, cov)
+            self.outcomes["correction_loop" if old is None else "correction_fused"] += 1
+            return True
+        if old is not None and rec.reason == "inconsistent":   # the fused loop left with the old one: put it back
+            self._loop_pairs.put(i, j, self.graph.add_between(i, j, old[1], old[2], "loop"), old[1], old[2])
+            self.graph.update()
+        self.outcomes["refused_correction"] += 1
+        return False
 
     def _edge(self, a: int, b: int, z, cov) -> bool:
         """Add the factor a -> b, or fuse it into the one already between the pair (replaced in

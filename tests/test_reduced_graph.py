@@ -42,8 +42,9 @@ def _scan(world: np.ndarray, pose: np.ndarray, t: float, rng) -> MergedScan:
                       np.full(n, np.nan), np.full(n, np.nan))
 
 
-def _laps(laps: int, seed: int = 4) -> tuple[list[KeyframeInput], np.ndarray]:
-    """Keyframes round a 2 m circle (centre (1.5, -1)) with noisy wheel increments; true poses."""
+def _laps(laps: int, seed: int = 4, yaw_bias: float = 0.0) -> tuple[list[KeyframeInput], np.ndarray]:
+    """Keyframes round a 2 m circle (centre (1.5, -1)) with noisy wheel increments (each turned by
+    ``yaw_bias`` rad more than the truth: heading drift); true poses."""
     rng = np.random.default_rng(seed)
     world = _room(rng)
     ang = np.arange(laps * LAP + 1) * (2 * np.pi / LAP)
@@ -54,7 +55,7 @@ def _laps(laps: int, seed: int = 4) -> tuple[list[KeyframeInput], np.ndarray]:
         if k == 0:
             items.append(KeyframeInput(Keyframe(0, 0.0, odom.copy(), _scan(world, pose, 0.0, rng))))
             continue
-        delta = relative_pose(truth[k - 1], pose) + rng.normal(0, sigma)
+        delta = relative_pose(truth[k - 1], pose) + rng.normal(0, sigma) + np.array([0.0, 0.0, yaw_bias])
         odom, travelled = compose(odom, delta), travelled + float(np.hypot(*delta[:2]))
         kf = Keyframe(k, 0.5 * k, odom.copy(), _scan(world, pose, 0.5 * k, rng), travelled)
         items.append(KeyframeInput(kf, delta, np.diag(np.square(sigma * 2))))
@@ -188,10 +189,11 @@ def test_fuse_and_invert():
     np.testing.assert_allclose(np.cov(inv.T), invert(z, c * 0.01)[1], rtol=0.05, atol=2e-6)
 
 
-def _drive_refusing(backend: GraphBackend, items, refuse, correction: bool = False) -> dict[int, tuple[int, np.ndarray]]:
-    """Feed every keyframe with the attachment registration refused ("ambiguous"; or, ``correction``,
-    accepted 0.3 m off the prediction) for the keys in ``refuse``; returns, for each refused key, the
-    previous keyframe's node and its offset composed with the odometry step (the chain's prediction)."""
+def _drive_refusing(backend: GraphBackend, items, refuse, correction: float = 0.0) -> dict[int, tuple[int, np.ndarray]]:
+    """Feed every keyframe with the attachment registration refused ("ambiguous"; or, ``correction``
+    > 0, accepted that many m off the prediction along the node's x: a false registration, as the
+    corridor's ~1 m aliasing) for the keys in ``refuse``; returns, for each refused key, the previous
+    keyframe's node and its offset composed with the odometry step (the chain's prediction)."""
     from mmwave_slam.backend.candidates import compose_with_covariance
 
     backend.set_scan_source(lambda key: items[key].keyframe.xy)
@@ -203,7 +205,10 @@ def _drive_refusing(backend: GraphBackend, items, refuse, correction: bool = Fal
         out = register_to(b, query, guess)
         if current["key"] not in refuse:
             return out
-        return ("accepted", guess + np.array([0.3, 0.0, 0.0]), *out[2:]) if correction else ("ambiguous", *out[1:])
+        if not correction:
+            return ("ambiguous", *out[1:])
+        cov = out[2] if out[2] is not None else np.diag([0.05, 0.05, 0.02]) ** 2
+        return "accepted", guess + np.array([correction, 0.0, 0.0]), cov, *out[3:]
 
     loops.register_to = register
     for item in items:
@@ -248,11 +253,13 @@ def test_a_refused_keyframe_in_mapped_ground_stays_on_the_odometry_chain(monkeyp
 def test_the_chain_ends_after_chain_distance_and_is_off_at_zero():
     """Every registration of lap 2 refused: the chain makes a node once it has run chain_distance
     (1 m: ~13 on a 12.6 m lap instead of one per keyframe); chain_distance 0 makes every refused
-    keyframe a node (the rule before the chain), and so does a too-large correction (a loop to close)."""
+    keyframe a node (the rule before the chain). Every registration of lap 2 accepted but 1 m off (a
+    false one): each correction loop is refused by the loop closer's residual check, so those keyframes
+    chain as the refused ones do."""
     items, _ = _laps(2, seed=8)
     refuse = set(range(LAP + 1, 2 * LAP + 1))
     nodes = {}
-    for dist, correction in ((1.0, False), (0.0, False), (1.0, True)):
+    for dist, correction in ((1.0, 0.0), (0.0, 0.0), (1.0, 1.0)):
         backend = _backend(True)
         rg = backend.config.reduced_graph.model_copy(update={"chain_distance": dist})
         backend.reduced.config = rg
@@ -262,7 +269,59 @@ def test_the_chain_ends_after_chain_distance_and_is_off_at_zero():
     (n_chain, chained), (n_off, chained_off), (n_corr, chained_corr) = nodes.values()
     assert 8 <= n_chain <= 16 and chained >= LAP - 16, nodes
     assert chained_off == 0 and n_off >= LAP - 5, nodes
-    assert chained_corr == 0 and n_corr >= LAP - 5, nodes
+    assert 8 <= n_corr <= 16 and chained_corr >= LAP - 16, nodes
+    assert red.outcomes["correction_loop"] == 0 and red.outcomes["refused_correction"] >= LAP - 16, red.outcomes
+
+
+def _no_loop_search(backend: GraphBackend) -> GraphBackend:
+    """The loop closer inserts loops but finds none itself (no pose or place candidates)."""
+    backend.loops.config = backend.loops.config.model_copy(update={"max_pose_candidates": 0, "max_place_candidates": 0})
+    return backend
+
+
+def test_a_repeated_drive_with_drift_adds_no_node_after_the_first_lap():
+    """Heading drift of 1.5 mrad per keyframe (0.09 rad a lap) and no loop search: the first keyframe of
+    lap 2 registers on lap 1's nodes > max_correction off its prediction; that registration enters as a
+    correction loop (last node -> the node it registered on), the loop closes and laps 2 and 3 attach:
+    no node beyond lap 1's (the rule before made every later keyframe a node: 190 for 3 laps, 0.5 m
+    RMS in lap 3), at most one correction loop per node pair, the poses follow the truth."""
+    items, truth = _laps(3, seed=4, yaw_bias=0.0015)
+    backend = _no_loop_search(_backend(True))
+    per_lap = _drive(backend, items)
+    (n1, _), (n2, f2), (n3, f3) = per_lap
+    red = backend.reduced
+    assert n3 == n2 == n1 and f3 == f2, per_lap                            # measured 61 nodes after each lap
+    assert red.outcomes["correction_loop"] >= 1 and red.outcomes["attached"] >= 2 * LAP - 5, red.outcomes
+    loops = backend.graph.factors("loop")
+    assert len({tuple(sorted(f.keys)) for f in loops}) == len(loops) >= 1  # one loop per pair
+    assert all(r.source == "attachment" for r in backend.loops.records)
+    poses = backend.poses()
+    err = np.hypot(*(np.array([poses[k] for k in range(len(truth))])[:, :2] - truth[:, :2]).T)
+    assert np.sqrt(np.mean(err[LAP:] ** 2)) < 0.06, np.sqrt(np.mean(err[LAP:] ** 2))   # measured 0.038
+
+
+def test_a_false_large_registration_does_not_move_the_graph():
+    """Three keyframes of lap 2 registered 1 m off along the node's x (accepted: the corridor's aliasing
+    measured on the 30-minute run): their correction loops are refused as inconsistent and removed, the
+    keyframes stay on the odometry chain, and every node ends where it ends without the false
+    registrations (within 5 mm); later keyframes attach as before."""
+    items, _ = _laps(2, seed=7)
+    items = items[:LAP + 30]
+    clean, false = _backend(True), _backend(True)
+    _drive_refusing(clean, items, set())
+    refuse = {LAP + 10, LAP + 11, LAP + 12}
+    expected = _drive_refusing(false, items, refuse, correction=1.0)
+    red = false.reduced
+    assert red.outcomes["refused_correction"] == 3 and red.outcomes["correction_loop"] == 0, red.outcomes
+    assert red.nodes == clean.reduced.nodes
+    assert [f.keys for f in false.graph.factors("loop")] == [f.keys for f in clean.graph.factors("loop")]
+    rejected = [r for r in false.loops.records if r.source == "attachment"]
+    assert [r.reason for r in rejected] == ["inconsistent"] * 3 and all(r.chi2 > 16.27 for r in rejected)
+    for key in sorted(refuse):                                              # chained: the odometry prediction
+        node, offset = red.place_of(key)
+        assert node == expected[key][0]
+        np.testing.assert_allclose(offset[:2], expected[key][1][:2], atol=1e-12)
+    np.testing.assert_allclose(false.graph.poses(), clean.graph.poses(), atol=5e-3)
 
 
 def test_pair_factors_store_exact_values():
