@@ -71,8 +71,6 @@ class ReducedGraph:
         self._offset_cov = np.zeros((3, 3))  # covariance of the newest keyframe's offset
         self._chain_start = (0.0, 0.0)       # (travelled m, offset yaw rad) of the last verified placement
         self._pairs = PairFactors()          # (i<j) -> factor id, z, cov of the pair's odometry factor
-        self._loop_pairs = PairFactors()     # (i<j) -> the same of the pair's correction loop
-        self._new_loops: list[LoopRecord] = []   # correction loops tried for the newest keyframe
         self._window: deque[Keyframe] = deque(maxlen=self.loops.config.submap_keyframes + 1)
         self._query = np.zeros((0, 2))
         self.keyframe_xy: Callable[[int], np.ndarray] | None = None
@@ -106,7 +104,6 @@ class ReducedGraph:
         if kf.key != len(self._places):
             raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._places)}")
         self._window.append(kf)
-        self._new_loops = []
         if kf.key == 0:
             self._query = self._local_cloud(kf.odom)
             return self._chain_node(item)
@@ -137,10 +134,8 @@ class ReducedGraph:
         return self._edge_node(kf, a, delta, cov, compose(pose_a, delta))
 
     def search(self, node: int | None) -> list[LoopRecord]:
-        """The newest keyframe's correction loops (already in the graph or refused), and the loop
-        search for a node just added (none for an attached keyframe)."""
-        found = [] if node is None else self.loops.search(node, query_xy=self._query)
-        return self._new_loops + found
+        """Loop search for a node just added (nothing for an attached keyframe)."""
+        return [] if node is None else self.loops.search(node, query_xy=self._query)
 
     # --- reading -----------------------------------------------------------------------------
 
@@ -205,8 +200,11 @@ class ReducedGraph:
                 travelled: float) -> tuple[tuple[int, np.ndarray, np.ndarray] | None, bool]:
         """(The node, offset and offset covariance the keyframe attaches to, or None (reason counted);
         whether a refused keyframe may stay on the odometry chain: a node was near the prediction
-        (mapped ground) and, when the registration found the graph off by more than ``max_correction``
-        there, it was refused as a loop (:meth:`_correction_loop`), not for b = a (no pair to tie))."""
+        (mapped ground) and, for a registration that moves the keyframe more than ``max_correction`` /
+        ``max_correction_angle``, the graph is too sure of a and b to be that far off
+        (:meth:`_graph_may_be_off`; ``refused_implausible``: the registration or the keyframe's offset
+        is off). A correction the graph's uncertainty allows is a loop still to close
+        (``refused_correction``): the keyframe becomes a node the loop closer sees."""
         cfg = self.config
         poses = self.graph.poses()
         dist = np.hypot(poses[:, 0] - predicted[0], poses[:, 1] - predicted[1])
@@ -219,55 +217,35 @@ class ReducedGraph:
             return None, False
         b = int(np.argmin(np.where(near, dist, np.inf)))
         guess = relative_pose(poses[b], predicted)
-        reason, r, cov_r, fitness, rmse = self.loops.register_to(b, self._query, guess)
+        reason, r, cov_r, _, _ = self.loops.register_to(b, self._query, guess)
         if reason != "accepted":
             self.outcomes[f"refused_{reason}"] += 1
             return None, True
         corr = r - guess
-        large = np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(wrap_angle(corr[2])) > cfg.max_correction_angle
+        corr[2] = wrap_angle(corr[2])
+        if np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(corr[2]) > cfg.max_correction_angle:
+            if self._graph_may_be_off(a, b, poses[b], corr):
+                self.outcomes["refused_correction"] += 1
+                return None, False
+            self.outcomes["refused_implausible"] += 1
+            return None, True
         if b != a:
             z, cz = compose_with_covariance(delta, cov, *invert(r, cov_r))
             z[2] = wrap_angle(z[2])
-            if large:
-                if not self._correction_loop(a, b, z, cz, fitness, rmse):
-                    return None, True
-            elif not self._edge(a, b, z, cz):
+            if not self._edge(a, b, z, cz):
                 self.outcomes["refused_inconsistent"] += 1
                 return None, True
-        elif large:
-            self.outcomes["refused_correction"] += 1
-            return None, False
         return (b, r, cov_r), True
 
-    def _correction_loop(self, a: int, b: int, z, cov, fitness: float, rmse: float) -> bool:
-        """An accepted registration on node b that moves the keyframe beyond ``max_correction``: the
-        factor a -> b = ``z`` (= D (+) r^-1, covariance ``cov`` in a's frame) enters as a loop through
-        :meth:`LoopCloser.insert` (robust kernel, removed again above ``residual_chi2``), fused with the
-        pair's earlier correction loop when the two agree (``fuse_chi2``; the old factor leaves iSAM2),
-        so a pair holds at most one. True when it stays in the graph (outcome ``correction_loop`` /
-        ``correction_fused``); else the pair keeps its old loop (outcome ``refused_correction``)."""
-        i, j = (a, b) if a < b else (b, a)
-        if a > b:
-            z, cov = invert(z, cov)
-        old = self._loop_pairs.get(i, j)
-        if old is not None:
-            z, cov, chi2 = fuse(old[1], old[2], z, cov)
-            if chi2 > self.config.fuse_chi2:
-                self.outcomes["refused_correction"] += 1
-                return False
-            self.graph.remove_factor(old[0])
-        rec = self.loops.insert(LoopRecord(j, i, "attachment", "accepted", z, cov, fitness, rmse))
-        self.loops.records.append(rec)
-        self._new_loops.append(rec)
-        if rec.accepted:
-            self._loop_pairs.put(i, j, rec.factor_id, z, cov)
-            self.outcomes["correction_loop" if old is None else "correction_fused"] += 1
-            return True
-        if old is not None and rec.reason == "inconsistent":   # the fused loop left with the old one: put it back
-            self._loop_pairs.put(i, j, self.graph.add_between(i, j, old[1], old[2], "loop"), old[1], old[2])
-            self.graph.update()
-        self.outcomes["refused_correction"] += 1
-        return False
+    def _graph_may_be_off(self, a: int, b: int, pose_b, corr) -> bool:
+        """Whether the graph may be off by the correction ``corr`` (x, y, yaw in b's frame) between
+        nodes a and b: its chi2 (3 dof, in ``map``) under the sum of their iSAM2 marginal covariances
+        (world) is within ``fuse_chi2``. The sum bounds the relative uncertainty (their correlation
+        only shrinks it), so a graph unsure there (a loop not yet closed) allows the correction."""
+        c, s = np.cos(pose_b[2]), np.sin(pose_b[2])
+        err = np.array([c * corr[0] - s * corr[1], s * corr[0] + c * corr[1], corr[2]])
+        cov = self.graph.marginal_covariance(a, world=True) + self.graph.marginal_covariance(b, world=True)
+        return float(err @ np.linalg.solve(cov, err)) <= self.config.fuse_chi2
 
     def _edge(self, a: int, b: int, z, cov) -> bool:
         """Add the factor a -> b, or fuse it into the one already between the pair (replaced in

@@ -253,58 +253,50 @@ def test_a_refused_keyframe_in_mapped_ground_stays_on_the_odometry_chain(monkeyp
 def test_the_chain_ends_after_chain_distance_and_is_off_at_zero():
     """Every registration of lap 2 refused: the chain makes a node once it has run chain_distance
     (1 m: ~13 on a 12.6 m lap instead of one per keyframe); chain_distance 0 makes every refused
-    keyframe a node (the rule before the chain). Every registration of lap 2 accepted but 1 m off (a
-    false one): each correction loop is refused by the loop closer's residual check, so those keyframes
-    chain as the refused ones do."""
+    keyframe a node (the rule before the chain). Every registration of lap 2 accepted 1 m off the
+    prediction: more than the graph's uncertainty allows (refused_implausible), chained the same way;
+    0.2 m off: within it (a loop still to close: refused_correction), mostly nodes (measured 47)."""
     items, _ = _laps(2, seed=8)
     refuse = set(range(LAP + 1, 2 * LAP + 1))
-    nodes = {}
-    for dist, correction in ((1.0, 0.0), (0.0, 0.0), (1.0, 1.0)):
+    nodes, outcomes = {}, {}
+    for dist, correction in ((1.0, 0.0), (0.0, 0.0), (1.0, 1.0), (1.0, 0.2)):
         backend = _backend(True)
         rg = backend.config.reduced_graph.model_copy(update={"chain_distance": dist})
         backend.reduced.config = rg
         _drive_refusing(backend, items, refuse, correction)
         red = backend.reduced
         nodes[dist, correction] = (sum(k > LAP for k in red.node_keyframe), red.outcomes["chained"])
-    (n_chain, chained), (n_off, chained_off), (n_corr, chained_corr) = nodes.values()
+        outcomes[correction] = red.outcomes
+    (n_chain, chained), (n_off, chained_off), (n_alias, chained_alias), (n_corr, _) = nodes.values()
     assert 8 <= n_chain <= 16 and chained >= LAP - 16, nodes
     assert chained_off == 0 and n_off >= LAP - 5, nodes
-    assert 8 <= n_corr <= 16 and chained_corr >= LAP - 16, nodes
-    assert red.outcomes["correction_loop"] == 0 and red.outcomes["refused_correction"] >= LAP - 16, red.outcomes
+    assert 8 <= n_alias <= 16 and chained_alias >= LAP - 16, nodes
+    assert outcomes[1.0]["refused_implausible"] >= LAP - 5 and not outcomes[1.0]["refused_correction"], outcomes
+    assert n_corr >= 0.6 * LAP and outcomes[0.2]["refused_correction"] >= 0.6 * LAP, (nodes, outcomes)
 
 
-def _no_loop_search(backend: GraphBackend) -> GraphBackend:
-    """The loop closer inserts loops but finds none itself (no pose or place candidates)."""
-    backend.loops.config = backend.loops.config.model_copy(update={"max_pose_candidates": 0, "max_place_candidates": 0})
-    return backend
-
-
-def test_a_repeated_drive_with_drift_adds_no_node_after_the_first_lap():
-    """Heading drift of 1.5 mrad per keyframe (0.09 rad a lap) and no loop search: the first keyframe of
-    lap 2 registers on lap 1's nodes > max_correction off its prediction; that registration enters as a
-    correction loop (last node -> the node it registered on), the loop closes and laps 2 and 3 attach:
-    no node beyond lap 1's (the rule before made every later keyframe a node: 190 for 3 laps, 0.5 m
-    RMS in lap 3), at most one correction loop per node pair, the poses follow the truth."""
+def test_a_repeated_drive_with_aliased_registrations_adds_no_node_after_the_first_lap():
+    """Three laps with heading drift (1.5 mrad per keyframe; the loop closer closes lap 1) and every
+    fourth registration of laps 2 and 3 accepted 1 m off along the node's x (the corridor's aliasing
+    measured on the 30-minute run; the graph, closed, is far surer of those places than 1 m): those
+    keyframes stay on the odometry chain, the next one attaches again, so the node count after lap 3 is
+    the one after lap 1 (the rule before made each of the 32 a node); the poses follow the truth."""
     items, truth = _laps(3, seed=4, yaw_bias=0.0015)
-    backend = _no_loop_search(_backend(True))
-    per_lap = _drive(backend, items)
-    (n1, _), (n2, f2), (n3, f3) = per_lap
+    backend = _backend(True)
+    alias = set(range(LAP + 2, 3 * LAP + 1, 4))
+    _drive_refusing(backend, items, alias, correction=1.0)
     red = backend.reduced
-    assert n3 == n2 == n1 and f3 == f2, per_lap                            # measured 61 nodes after each lap
-    assert red.outcomes["correction_loop"] >= 1 and red.outcomes["attached"] >= 2 * LAP - 5, red.outcomes
-    loops = backend.graph.factors("loop")
-    assert len({tuple(sorted(f.keys)) for f in loops}) == len(loops) >= 1  # one loop per pair
-    assert all(r.source == "attachment" for r in backend.loops.records)
+    assert red.outcomes["refused_implausible"] == len(alias) and red.outcomes["chained"] >= len(alias) - 2, red.outcomes
+    assert sum(k > LAP for k in red.node_keyframe) <= 2, red.outcomes      # measured 0 (62 nodes, all lap 1)
     poses = backend.poses()
     err = np.hypot(*(np.array([poses[k] for k in range(len(truth))])[:, :2] - truth[:, :2]).T)
-    assert np.sqrt(np.mean(err[LAP:] ** 2)) < 0.06, np.sqrt(np.mean(err[LAP:] ** 2))   # measured 0.038
+    assert np.sqrt(np.mean(err[LAP:] ** 2)) < 0.05, np.sqrt(np.mean(err[LAP:] ** 2))
 
 
 def test_a_false_large_registration_does_not_move_the_graph():
-    """Three keyframes of lap 2 registered 1 m off along the node's x (accepted: the corridor's aliasing
-    measured on the 30-minute run): their correction loops are refused as inconsistent and removed, the
-    keyframes stay on the odometry chain, and every node ends where it ends without the false
-    registrations (within 5 mm); later keyframes attach as before."""
+    """Three keyframes of lap 2 registered 1 m off (accepted by the verification: an alias): refused as
+    implausible, they stay on the odometry chain (offset = the composed odometry), no node, no factor, no loop; every node
+    ends within 5 mm of where it ends without the false registrations."""
     items, _ = _laps(2, seed=7)
     items = items[:LAP + 30]
     clean, false = _backend(True), _backend(True)
@@ -312,14 +304,12 @@ def test_a_false_large_registration_does_not_move_the_graph():
     refuse = {LAP + 10, LAP + 11, LAP + 12}
     expected = _drive_refusing(false, items, refuse, correction=1.0)
     red = false.reduced
-    assert red.outcomes["refused_correction"] == 3 and red.outcomes["correction_loop"] == 0, red.outcomes
+    assert red.outcomes["refused_implausible"] == 3 and red.outcomes["chained"] == 3, red.outcomes
     assert red.nodes == clean.reduced.nodes
     assert [f.keys for f in false.graph.factors("loop")] == [f.keys for f in clean.graph.factors("loop")]
-    rejected = [r for r in false.loops.records if r.source == "attachment"]
-    assert [r.reason for r in rejected] == ["inconsistent"] * 3 and all(r.chi2 > 16.27 for r in rejected)
-    for key in sorted(refuse):                                              # chained: the odometry prediction
+    for key in sorted(refuse):
         node, offset = red.place_of(key)
-        assert node == expected[key][0]
+        assert node == expected[key][0] and red.node_keyframe[node] != key
         np.testing.assert_allclose(offset[:2], expected[key][1][:2], atol=1e-12)
     np.testing.assert_allclose(false.graph.poses(), clean.graph.poses(), atol=5e-3)
 
@@ -344,6 +334,7 @@ def test_pair_factors_store_exact_values():
 def test_merge_range_must_be_below_keyframe_spacing():
     with pytest.raises(ValueError, match="recent_merge_distance"):
         BackendConfig(reduced_graph=ReducedGraphConfig(enabled=True, recent_merge_distance=0.25))
+
 
 
 def _room_bag(tmp_path):
