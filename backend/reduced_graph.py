@@ -16,8 +16,11 @@ keyframe spacing: driving on adds nodes, standing still does not) is the candida
 when its local cloud (k at ``predicted`` and its ``submap_keyframes`` predecessors at their estimates) registers on
 b's submap (:meth:`LoopCloser.register_to`: fitness, RMSE, uniqueness), the registration moves it
 less than ``max_correction`` / ``max_correction_angle`` from the prediction, and (b != a) the factor
-a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). A refused k with a node near
-(mapped ground; not for a too-large correction, which is a loop to close) stays on the odometry
+a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). A larger correction is a loop
+still to close only where the graph is unsure enough of a and b to be that far off (their iSAM2
+marginals); elsewhere the registration or k's offset is what is off (``refused_implausible``: on the
+30-minute repeated route mostly ~1 m corridor aliases). A refused k with a node near (mapped ground;
+not for a correction that may be a loop to close) stays on the odometry
 chain: it is placed at a with offset D (covariance composed on), while the chain has run at most
 ``chain_distance`` m / ``chain_angle`` rad since the last node or registered attachment. Otherwise k
 becomes node n: with the standard wheel + ICP factors of ``OnlineBackend`` when k-1 is node n-1
