@@ -67,6 +67,20 @@ class LiveError(RuntimeError):
     """The run cannot start: a radar has no port, the bag cannot be created."""
 
 
+def wall_minus_monotonic(reads: int = 3) -> float:
+    """``time.time() - time.monotonic()`` (s) from the tightest of ``reads`` back-to-back clock reads,
+    so a thread switch between two reads (up to the 5 ms GIL switch interval, more on a loaded host)
+    does not enter the result."""
+    best_width, best = float("inf"), 0.0
+    for _ in range(reads):
+        m0 = time.monotonic()
+        wall = time.time()
+        m1 = time.monotonic()
+        if m1 - m0 < best_width:
+            best_width, best = m1 - m0, wall - 0.5 * (m0 + m1)
+    return best
+
+
 class LiveRunner:
     """Runs the robot's sensors live into ``out_dir`` (bag ``out_dir/bag``, CAN frames
     ``out_dir/can.log``) and hands time-ordered events to ``sink``. ``cli_ports`` / ``data_ports``
@@ -141,7 +155,7 @@ class LiveRunner:
             self._recorder = BagRecorder(self.out_dir / BAG_NAME, self.robot, meta).open()
         except BagWriteError as exc:
             raise LiveError(str(exc)) from None
-        self._offset = time.time() - time.monotonic()
+        self._offset = wall_minus_monotonic()
         self._t0 = time.monotonic()
         self._started = True
         for radar in self.robot.radars:  # readers first, so the first frames after sensorStart are kept
@@ -251,7 +265,9 @@ class LiveRunner:
                 self._take(replace(frame, t=frame.t + self._offset), now)
         if self._can is None:
             return
-        correction = now + self._offset - time.time()  # non-zero only if the wall clock jumped
+        # run clock minus wall clock, read now: zero unless the wall clock stepped since start. Not from
+        # ``now``: recording the radar frames above (and any thread switch) happened after it was read.
+        correction = self._offset - wall_minus_monotonic()
         while True:
             try:
                 ws = self._can.queue.get_nowait()

@@ -71,6 +71,20 @@ def test_late_events_are_delivered_and_counted(tmp_path):
     assert runner.late == 3 and runner.delivered == 4
 
 
+def test_wheel_stamps_do_not_take_the_time_the_drain_spent_before_reading_them(tmp_path):
+    """A wheel tick keeps its interface stamp (wall clock -> run clock) however stale the drain's
+    ``now`` is: recording the radar frames first, or a thread switch, must not shift it."""
+    runner = LiveRunner(ROBOT, tmp_path / "run", data_ports={r.name: "/dev/null-none" for r in ROBOT.radars},
+                        configure=False, can_interface="virtual", can_channel="test-stamp", status_stream=io.StringIO())
+    with runner:
+        sent = time.time() - 0.05
+        runner._can.queue.put(WheelSpeeds(sent, 0.1, 0.2))
+        runner._drain(time.monotonic() - 0.4)   # as if recording radar frames had taken 0.4 s
+    wheels = [e for e in open_log(tmp_path / "run" / "bag").events() if isinstance(e, WheelSpeeds)]
+    assert len(wheels) == 1 and runner.can_restamped == 0
+    assert wheels[0].t == pytest.approx(sent, abs=2e-3)
+
+
 def test_missing_ports_and_existing_bag_are_clear_errors(tmp_path):
     robot = ROBOT.model_copy(update={"radars": [r.model_copy(update={"serial": r.serial.model_copy(
         update={"data_port": None})}) for r in ROBOT.radars]})
