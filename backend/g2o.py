@@ -110,8 +110,9 @@ def read_g2o(path: str | Path) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values
 
 
 def write_g2o(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, path: str | Path) -> None:
-    """Write the poses and the Gaussian part of every BetweenFactorPose2 (17 significant digits)."""
-    edges = edge_arrays(graph)
+    """Write the poses and the Gaussian part of every BetweenFactorPose2 (17 significant digits); a
+    graph of one pose (a run that ended at its first keyframe) is written as its vertex alone."""
+    edges = edge_arrays(graph, allow_empty=True)
     lines = []
     for key in sorted(values.keys()):
         p = values.atPose2(key)
@@ -123,8 +124,9 @@ def write_g2o(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, path: str
     Path(path).write_text("\n".join(lines) + "\n")
 
 
-def edge_arrays(graph: gtsam.NonlinearFactorGraph) -> EdgeArrays:
-    """Collect the graph's BetweenFactorPose2 factors (other factors are skipped) as arrays."""
+def edge_arrays(graph: gtsam.NonlinearFactorGraph, allow_empty: bool = False) -> EdgeArrays:
+    """Collect the graph's BetweenFactorPose2 factors (other factors are skipped) as arrays; a graph
+    without any is a G2oError unless ``allow_empty`` (then the arrays are empty)."""
     pairs, z, info, index = [], [], [], []
     for k in range(graph.size()):
         factor = graph.at(k)
@@ -136,12 +138,13 @@ def edge_arrays(graph: gtsam.NonlinearFactorGraph) -> EdgeArrays:
         z.append((m.x(), m.y(), m.theta()))
         info.append(gaussian_part(factor.noiseModel()).information())
         index.append(k)
-    if not pairs:
+    if not pairs and not allow_empty:
         raise G2oError("the graph has no BetweenFactorPose2 factors")
-    pairs_arr = np.array(pairs, dtype=np.int64)
+    pairs_arr = np.array(pairs, dtype=np.int64).reshape(-1, 2)
     keys, inverse = np.unique(pairs_arr, return_inverse=True)
     inverse = inverse.reshape(-1, 2)
-    return EdgeArrays(keys, inverse[:, 0], inverse[:, 1], np.array(z), np.array(info), np.array(index))
+    return EdgeArrays(keys, inverse[:, 0], inverse[:, 1], np.array(z).reshape(-1, 3), np.array(info).reshape(-1, 3, 3),
+                      np.array(index, dtype=np.int64))
 
 
 def poses_array(values: gtsam.Values, keys: np.ndarray) -> np.ndarray:

@@ -150,6 +150,16 @@ def test_truncated_bag_runs_up_to_the_damage(bag, tmp_path):
     assert any("LOG DAMAGED" in line for line in summary_lines(m))
 
 
+def test_a_run_that_ends_at_its_first_keyframe_writes_its_outputs(bag, tmp_path):
+    """A live run stopped after a moment (one keyframe, no factor between poses) still writes the
+    contract: graph.g2o then holds the one vertex."""
+    m = run_log(bag, tmp_path / "out", progress=False, max_duration=0.3)
+    assert m["keyframes"] == 1
+    assert (tmp_path / "out" / "graph.g2o").read_text().startswith("VERTEX_SE2 0 ")
+    assert "EDGE_SE2" not in (tmp_path / "out" / "graph.g2o").read_text()
+    assert (tmp_path / "out" / "map.pgm").is_file() and (tmp_path / "out" / "trajectory.tum").is_file()
+
+
 def test_carmen_prefix_runs_with_log_odometry(shared_data, tmp_path):
     log = shared_data / "carmen" / "intel.clf.bz2"
     if not log.is_file():
