@@ -197,20 +197,9 @@ class WheelCalibration:
         return kt, vt, ky, vy
 
     def apply(self, delta, cov) -> tuple[np.ndarray, np.ndarray]:
-        """Calibrated wheel increment (dx m, dy m, dyaw rad) and covariance (3 x 3), same frame:
-        ``J delta`` and ``J cov J^T`` plus the scales' own variance, J = diag(k_t, k_t, k_yaw)."""
-        d = np.asarray(delta, dtype=np.float64)
-        c = np.asarray(cov, dtype=np.float64)
-        kt, vt, ky, vy = self.scales()
-        if kt == 1.0 and ky == 1.0:
-            return d, c
-        jac = np.array([kt, kt, ky])
-        out = d * jac
-        out_cov = c * np.outer(jac, jac)
-        tr = np.array([d[0], d[1], 0.0])
-        out_cov = out_cov + vt * np.outer(tr, tr)
-        out_cov[2, 2] += vy * d[2] ** 2
-        return out, out_cov
+        """Calibrated wheel increment (dx m, dy m, dyaw rad) and covariance (3 x 3), same frame, with
+        the scales applied right now (:func:`scale_increment` of :meth:`scales`)."""
+        return scale_increment(delta, cov, *self.scales())
 
     def report(self) -> dict[str, float | int | None]:
         """Estimates, 1-sigmas, step counts and the time (s) each scale was first applied (JSON-able)."""
@@ -224,3 +213,21 @@ class WheelCalibration:
                 "translation_confident_since_s": t.confident_since,
                 "yaw_scale": y.estimate, "yaw_sigma": y.sigma, "yaw_applied": ky,
                 "yaw_steps": y.accepted, "yaw_outliers": y.outliers, "yaw_variance_factor": y.factor, "yaw_degenerate": y.degenerate, "yaw_confident_since_s": y.confident_since}
+
+
+def scale_increment(delta, cov, kt: float, vt: float, ky: float = 1.0, vy: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Wheel increment (dx m, dy m, dyaw rad; frame of its start) and covariance (3 x 3) with the
+    translation scale ``kt`` (variance ``vt``) and yaw scale ``ky`` (variance ``vy``) applied:
+    ``J delta`` and ``J cov J^T`` plus the scales' own variance, J = diag(k_t, k_t, k_yaw). Exact for
+    an increment composed of many steps as far as ``kt`` goes (the steps' rotations do not change)."""
+    d = np.asarray(delta, dtype=np.float64)
+    c = np.asarray(cov, dtype=np.float64)
+    if kt == 1.0 and ky == 1.0:
+        return d, c
+    jac = np.array([kt, kt, ky])
+    out = d * jac
+    out_cov = c * np.outer(jac, jac)
+    tr = np.array([d[0], d[1], 0.0])
+    out_cov = out_cov + vt * np.outer(tr, tr)
+    out_cov[2, 2] += vy * d[2] ** 2
+    return out, out_cov

@@ -120,7 +120,9 @@ class PoseOdometry:
 @dataclass(eq=False)
 class Candidate:
     """A keyframe candidate: index, time (s), odometry pose in ``odom`` and its scan (base_link);
-    for index > 0 the odometry increment + covariance and the ICP step from the previous candidate."""
+    for index > 0 the odometry increment + covariance and the ICP step from the previous candidate,
+    and ``wheel_scale``: the wheel translation scale and its variance (k_t, var k_t) the increment
+    was calibrated with ((1, 0): not yet calibrated; None: not known, e.g. an older frontend cache)."""
 
     index: int
     t: float
@@ -129,6 +131,7 @@ class Candidate:
     wheel_delta: np.ndarray | None = None
     wheel_covariance: np.ndarray | None = None
     icp: IcpStep | None = None
+    wheel_scale: tuple[float, float] | None = None
 
 
 def compose_with_covariance(d1, c1, d2, c2) -> tuple[np.ndarray, np.ndarray]:
@@ -147,6 +150,14 @@ def applied_step(step: IcpStep, fused_poses: bool) -> np.ndarray:
     the wheel-fused step when ``fused_poses`` (``frontend.icp.fuse_with_wheels``) or the step failed
     (then ``fused`` is the wheel increment), the registration's ``delta`` otherwise."""
     return step.fused if (fused_poses or not step.ok) else step.delta
+
+
+def span_scale(candidates: list[Candidate]) -> tuple[float, float] | None:
+    """The wheel scale (k_t, var k_t) the increments from ``candidates[0]`` to ``candidates[-1]`` were
+    calibrated with: the steps' common one, None when they differ (the scale changed within the span)
+    or one is not known."""
+    scales = {c.wheel_scale for c in candidates[1:]}
+    return scales.pop() if len(scales) == 1 else None
 
 
 def chain_steps(candidates: list[Candidate]) -> tuple[np.ndarray, np.ndarray, IcpStep | None]:

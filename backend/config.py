@@ -100,6 +100,8 @@ class GraphConfig(Strict):
     prior_sigmas: tuple[float, float, float] = Field((1e-3, 1e-3, 1e-3), description="m, m, rad")
     odometry_sigma_floor: tuple[float, float, float] = Field((1e-3, 1e-3, 1e-3), description="m, m, rad")
     wheels_with_icp: bool = Field(True, description="keep the wheel factor next to a successful ICP factor")
+    recalibrate_wheel_factors: bool = Field(
+        True, description="re-add the wheel factors from before the wheel translation scale was confident with it")
     bridge_sigmas: tuple[float, float, float] = Field(
         (1.0, 1.0, 0.5), description="m, m, rad: weak factor that keeps a keyframe whose updates failed in the chain")
     loop_kernel: Kernel = "cauchy"

@@ -241,6 +241,7 @@ class FrontendChain:
         except ValueError:
             self.drops["candidate_no_odometry"] += 1
             return []
+        kt, vt, _, _ = self.calibration.scales()
         delta, cov = self.calibration.apply(raw, raw_cov)   # ICP prior and graph wheel factor
         start = time.perf_counter()
         step = self.icp.register(scan, delta, cov)
@@ -250,6 +251,7 @@ class FrontendChain:
         if step is not None:
             self.counts[f"icp_{'accepted' if step.ok else step.reason}"] += 1
         cand = Candidate(len(self.candidates), scan.t, odom, scan,
-                         None if prev is None else delta, None if prev is None else cov, step)
+                         None if prev is None else delta, None if prev is None else cov, step,
+                         None if prev is None else (float(kt), float(vt)))
         self.candidates.append(cand)
         return [cand]

@@ -15,12 +15,13 @@ from typing import Callable
 import numpy as np
 
 from mmwave_slam.backend.allocator import Trimmer
-from mmwave_slam.backend.candidates import Candidate, chain_steps
+from mmwave_slam.backend.candidates import Candidate, chain_steps, span_scale
 from mmwave_slam.backend.config import BackendConfig
 from mmwave_slam.backend.graph import GraphUpdateError, PoseGraph, as_array
 from mmwave_slam.backend.keyframes import Keyframe, KeyframeSelector
 from mmwave_slam.backend.loop_closure import LoopCloser, LoopRecord
 from mmwave_slam.backend.reduced_graph import ReducedGraph
+from mmwave_slam.backend.wheel_recalibration import WheelRecalibration
 from mmwave_slam.frontend.icp import IcpStep, compose
 
 
@@ -58,6 +59,8 @@ class KeyframeInput:
     wheel_delta: np.ndarray | None = None
     wheel_covariance: np.ndarray | None = None
     icp: IcpStep | None = None
+    #: (k_t, var k_t) the wheel increment was calibrated with ((1, 0): not yet; None: not known or mixed)
+    wheel_scale: tuple[float, float] | None = None
 
 
 class OnlineBackend:
@@ -72,6 +75,10 @@ class OnlineBackend:
         self.bridged = 0           # keyframes that entered only on the weak bridge factor
         self.refused: Counter = Counter()   # keyframes whose factors were refused (bad input), by error type
         self.refused_messages: list[str] = []   # their messages (the first MAX_ERRORS_KEPT)
+        cal = cfg.kinematics.calibration   # nothing to wait for when no sensor measures the translation scale
+        self.recalibration = WheelRecalibration(self.graph, cfg.graph.recalibrate_wheel_factors and cal.enabled
+                                                and (cal.doppler_translation or cal.icp_translation))
+        self._wheel_factor: tuple | None = None   # (id, i, j, delta, cov) of the wheel factor just queued
 
     def add(self, item: KeyframeInput, search_loops: bool = True, cloud: np.ndarray | None = None) -> np.ndarray:
         """Add the keyframe's pose and factors, update iSAM2, search loops; returns its pose (map).
@@ -81,19 +88,23 @@ class OnlineBackend:
         nothing queued and enters on the bridge factor (counted in :attr:`refused`), so the next
         keyframe still has its predecessor in the graph."""
         kf, graph = item.keyframe, self.graph
+        self._wheel_factor = None
         if kf.key == 0:
             graph.add_pose(0, kf.odom)
             graph.update()
         elif self._queued(item, self._queue):
             try:
                 graph.update()
+                self._committed_wheel(item)
             except GraphUpdateError:   # rolled back (counted in graph.update_failures): retry on the wheel factor alone
                 if self._queued(item, self._queue_wheel):
                     try:
                         graph.update()
+                        self._committed_wheel(item)
                         self.wheel_fallbacks += 1
                     except GraphUpdateError:   # still rolled back: bridge the key so later keyframes connect
                         self._bridge(kf.key, item.wheel_delta)
+        self.recalibration.on_keyframe(item.wheel_scale)
         self.loops.add_keyframe(kf, cloud)
         if search_loops:
             self.loops.search(kf.key)
@@ -113,11 +124,20 @@ class OnlineBackend:
             self._bridge(item.keyframe.key, np.zeros(3) if item.wheel_delta is None else item.wheel_delta)
             return False
 
+    def _committed_wheel(self, item: KeyframeInput) -> None:
+        """The keyframe's update went in: its wheel factor may wait for the wheel scale (``recalibration``)."""
+        if self._wheel_factor is not None:
+            self.recalibration.added(*self._wheel_factor, item.wheel_scale)
+
+    def _add_wheel(self, item: KeyframeInput) -> None:
+        key = item.keyframe.key
+        fid = self.graph.add_between(key - 1, key, item.wheel_delta, item.wheel_covariance, "wheel")
+        self._wheel_factor = (fid, key - 1, key, item.wheel_delta, item.wheel_covariance)
+
     def _queue_wheel(self, item: KeyframeInput) -> None:
         """Queue a keyframe's pose on its wheel factor alone (the retry after a failed update)."""
         self.graph.add_pose(item.keyframe.key, compose(self.graph.latest, item.wheel_delta))
-        self.graph.add_between(item.keyframe.key - 1, item.keyframe.key, item.wheel_delta,
-                               item.wheel_covariance, "wheel")
+        self._add_wheel(item)
 
     def _queue(self, item: KeyframeInput) -> None:
         """Queue a keyframe's pose and its wheel / ICP factors (ValueError on bad input)."""
@@ -128,7 +148,7 @@ class OnlineBackend:
         step = item.icp.fused if icp_ok else item.wheel_delta
         graph.add_pose(kf.key, compose(graph.latest, step))
         if not icp_ok or graph.config.wheels_with_icp:
-            graph.add_between(kf.key - 1, kf.key, item.wheel_delta, item.wheel_covariance, "wheel")
+            self._add_wheel(item)
         if icp_ok:
             graph.add_between(kf.key - 1, kf.key, item.icp.delta, item.icp.covariance, "icp")
         else:
@@ -178,7 +198,8 @@ class GraphBackend:
         if kf is None:
             self._since.append(cand)
             return None
-        item = KeyframeInput(kf) if kf.key == 0 else KeyframeInput(kf, *chain_steps([*self._since, cand]))
+        span = [*self._since, cand]
+        item = KeyframeInput(kf) if kf.key == 0 else KeyframeInput(kf, *chain_steps(span), span_scale(span))
         self._since = [cand]
         return item
 

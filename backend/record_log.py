@@ -35,7 +35,7 @@ _STEP = tuple((f"icp_{n}", w) for n, w in (
     ("t0", 1), ("t1", 1), ("ok", 1), ("delta", 3), ("covariance", 9), ("wheel_delta", 3), ("fused", 3),
     ("fused_covariance", 9), ("n_points", 1), ("n_correspondences", 1), ("inlier_ratio", 1), ("mahalanobis2", 1)))
 _CAND = (("t", 1), ("odom", 3), ("has_step", 1), ("wheel_delta", 3), ("wheel_covariance", 9), ("has_icp", 1),
-         ("icp_reason", 1)) + _STEP
+         ("icp_reason", 1), ("wheel_scale", 2)) + _STEP    # wheel_scale NaN: not known
 # own: 0 = the update's step is its candidate's, 1 = it is None, 2 = its own step (the icp_ columns)
 _UPD = (("key", 1), ("candidate", 1), ("t", 1), ("pose", 3), ("odom", 3), ("travelled", 1), ("graph_ms", 1),
         ("loop_ms", 1), ("graph_updates", 1), ("graph_nodes", 1), ("own", 1), ("icp_reason", 1)) + _STEP
@@ -180,14 +180,17 @@ class CandidateLog(_Log[Candidate]):
         has = c.wheel_delta is not None
         return np.array([c.t, *np.ravel(c.odom), float(has), *(np.ravel(c.wheel_delta) if has else np.zeros(3)),
                          *(np.ravel(c.wheel_covariance) if has else np.zeros(9)), float(c.icp is not None),
-                         self._code(c.icp.reason if c.icp is not None else ""), *_step_row(c.icp)], dtype=np.float64)
+                         self._code(c.icp.reason if c.icp is not None else ""),
+                         *(c.wheel_scale if c.wheel_scale is not None else (np.nan, np.nan)), *_step_row(c.icp)],
+                        dtype=np.float64)
 
     def _build(self, index: int, r: dict[str, np.ndarray]) -> Candidate:
         step = self._step(r) if r["has_icp"][0] else None
         has = bool(r["has_step"][0])
         return Candidate(index, float(r["t"][0]), r["odom"].copy(), None,
                          r["wheel_delta"].copy() if has else None,
-                         r["wheel_covariance"].reshape(3, 3).copy() if has else None, step)
+                         r["wheel_covariance"].reshape(3, 3).copy() if has else None, step,
+                         None if np.isnan(r["wheel_scale"][0]) else (float(r["wheel_scale"][0]), float(r["wheel_scale"][1])))
 
 
 class UpdateLog(_Log):  # of KeyframeUpdate (not imported: graph_backend is the caller's side)

@@ -116,6 +116,10 @@ backend:
     # Keep the wheel factor next to a successful ICP factor: the ICP covariance along a corridor is
     # only its max_variance cap, so the wheels carry that direction (false = wheels only on failure).
     wheels_with_icp: true
+    # Once the wheel translation scale is confident (kinematics.calibration, ~20-25 s into the corridor), the
+    # wheel factors of the keyframes before it (still at scale 1: 0.8 % short) are re-added with it, in one
+    # extra iSAM2 update (backend/wheel_recalibration.py; docs/backend.md "Wheel calibration").
+    recalibrate_wheel_factors: true
     # A keyframe whose update fails twice (with its factors, then on its wheel factor alone) enters on
     # this weak, well-conditioned factor so later keyframes still connect (engineering choice: looser
     # than any real keyframe step; counted as graph_update_failures.bridged in metrics.json).

@@ -56,6 +56,10 @@ backend:
     # Keep the wheel factor next to a successful ICP factor: the ICP covariance along a corridor is
     # only its max_variance cap, so the wheels carry that direction (false = wheels only on failure).
     wheels_with_icp: true
+    # Wheel factors re-added once the wheel translation scale is confident (backend/wheel_recalibration.py).
+    # A laser log has no Doppler and icp_translation is off, so the scale never becomes confident: the
+    # factors are remembered for MAX_PENDING (4096) keyframes, then forgotten (metrics.json wheel_recalibration).
+    recalibrate_wheel_factors: true
     # A keyframe whose update fails twice (with its factors, then on its wheel factor alone) enters on
     # this weak, well-conditioned factor so later keyframes still connect (engineering choice: looser
     # than any real keyframe step; counted as graph_update_failures.bridged in metrics.json).

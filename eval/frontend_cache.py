@@ -1,7 +1,8 @@
 """``frontend.npz``: what a run's frontend produced, so ``reoptimize`` can rebuild the graph alone.
 
 Holds every keyframe candidate (time, odometry pose, scan arrays joined with offsets, the odometry
-increment + covariance and the ICP step from the previous candidate), every merged frame (time,
+increment + covariance, the wheel translation scale it was calibrated with and the ICP step from the
+previous candidate), every merged frame (time,
 odometry pose, candidate, frontend latencies in ms), the input scans' times and odometry poses, and
 ``frontend_hash``: a SHA-256 over everything upstream of the backend graph (frontend, kinematics
 and pose-odometry config sections, the seed, the robot, and the log's path, size and mtime).
@@ -71,6 +72,8 @@ def save_frontend(path: str | Path, candidates: list[Candidate], frames: list[Fr
     out["wheel_delta"] = np.array([c.wheel_delta if c.wheel_delta is not None else np.zeros(3) for c in candidates]).reshape(n, 3)
     out["wheel_covariance"] = np.array([c.wheel_covariance if c.wheel_covariance is not None else np.zeros((3, 3))
                                         for c in candidates]).reshape(n, 3, 3)
+    out["wheel_scale"] = np.array([c.wheel_scale if c.wheel_scale is not None else (np.nan, np.nan)
+                                   for c in candidates], dtype=np.float64).reshape(n, 2)
     steps = [c.icp for c in candidates]
     for name in STEP_ARRAYS:
         shape = (3, 3) if "covariance" in name else (3,)
@@ -94,6 +97,8 @@ def load_frontend(path: str | Path) -> dict:
         raise CacheError(f"{path}: cannot read the frontend cache: {exc}") from None
     try:
         off = data["offsets"]
+        # a cache written before wheel_scale existed: not known (no keyframe is re-calibrated afterwards)
+        scales = data.get("wheel_scale", np.full((len(data["t"]), 2), np.nan))
         candidates = []
         for k in range(len(data["t"])):
             sl = slice(int(off[k]), int(off[k + 1]))
@@ -107,9 +112,11 @@ def load_frontend(path: str | Path) -> dict:
                                arrays["fused_covariance"], int(sc["n_points"]), int(sc["n_correspondences"]),
                                float(sc["inlier_ratio"]), float(sc["mahalanobis2"]))
             has = bool(data["has_step"][k])
+            ks = scales[k]
             candidates.append(Candidate(k, float(data["t"][k]), data["odom"][k], scan,
                                         data["wheel_delta"][k] if has else None,
-                                        data["wheel_covariance"][k] if has else None, step))
+                                        data["wheel_covariance"][k] if has else None, step,
+                                        None if np.isnan(ks[0]) else (float(ks[0]), float(ks[1]))))
         frames = [FrameRecord(float(t), None if np.isnan(o).any() else o, int(c),
                               dict(zip(FRONTEND_STAGES, map(float, lat))))
                   for t, o, c, lat in zip(data["frame_t"], data["frame_odom"], data["frame_candidate"],

@@ -108,6 +108,7 @@ def run_metrics(pipe: SlamPipeline, ctx: RunContext, kf_t, kf) -> dict:
             "dropped": pipe.dropped(),
             "wheel_calibration": (pipe.frontend.calibration.report() if not ctx.reused_frontend else
                                   {"reused_frontend": True, "see": "the first run's metrics.json / frontend.npz info"}),
+            "wheel_recalibration": pipe.backend.online.recalibration.report(),
             "counts": dict(pipe.frontend.counts), "errors": pipe.errors, "error_counts": dict(pipe.error_counts),
             "damage": ctx.damage, "log_warnings": ctx.log_warnings[:20], "reused_frontend": ctx.reused_frontend}
 

@@ -122,6 +122,23 @@ def test_reoptimize_reuses_the_frontend_and_changes_the_graph(run_dir, tmp_path,
         assert (tmp_path / "re" / name).is_file(), name
 
 
+def test_reoptimize_with_the_same_config_gives_the_same_trajectory(bag, tmp_path, monkeypatch):
+    """The wheel scales the candidates were calibrated with round-trip through frontend.npz, so the
+    re-built graph re-expresses the same early wheel factors (backend/wheel_recalibration.py). The
+    scale is made confident early (1 % instead of 0.3 %) so the 30 s log gets there."""
+    cfg = yaml.safe_load((reopt.load_slam_config.__globals__["DEFAULT_SLAM_CONFIG"]).read_text())
+    cfg["backend"]["kinematics"]["calibration"]["confident_sigma"] = 0.01
+    path = tmp_path / "early.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    first = run_log(bag, tmp_path / "run", config=path, progress=False)
+    assert first["wheel_recalibration"]["recalibrated_wheel_factors"] > 10
+    monkeypatch.setattr(reopt, "run_log", lambda *a, **k: (_ for _ in ()).throw(AssertionError("the frontend ran")))
+    m = reopt.reoptimize(tmp_path / "run", path, tmp_path / "re", progress=False)
+    assert m["reoptimize"]["frontend"] == "reused"
+    assert m["wheel_recalibration"] == first["wheel_recalibration"]
+    assert (tmp_path / "re" / "trajectory.tum").read_text() == (tmp_path / "run" / "trajectory.tum").read_text()
+
+
 def test_reoptimize_reruns_a_changed_frontend(run_dir, tmp_path, monkeypatch):
     cfg = yaml.safe_load((reopt.load_slam_config.__globals__["DEFAULT_SLAM_CONFIG"]).read_text())
     cfg["frontend"]["merge"]["accumulate"]["scans"] = 3
