@@ -123,7 +123,9 @@ def test_failing_pipeline_stops_being_fed_but_recording_goes_on(tmp_path):
 
 
 def test_cli_live_against_hil_with_no_configure(tmp_path, capsys):
-    with HilSimulator("thesis_corridor", ROBOT, 2.0, 7, autostart=True) as hil:
+    # 5 s of sensor data for a 1.5 s recording: a cold process (imports, kernel loading) may start the
+    # runner a second or two after the simulator has begun to play
+    with HilSimulator("thesis_corridor", ROBOT, 5.0, 7, autostart=True) as hil:
         radars = [a for n, (_, data) in hil.ports.items() for a in ("--radar", f"{n}={data}")]  # data port only
         code = cli.main(["live", "--out", str(tmp_path / "run"), "--no-configure", "--duration", "1.5", *radars,
                          "--can-interface", "virtual", "--can-channel", hil.can_channel])
