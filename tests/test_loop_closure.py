@@ -181,10 +181,11 @@ def test_loop_search_work_is_bounded_on_the_60s_corridor():
     assert work["searches"] <= len(items) / lc.min_interval + 1
     assert work["submaps_built"] <= work["verified"]
     assert sum(backend.loops.counts().values()) == work["verified"] == len(backend.loops.records)
-    # iSAM2 updates: one per keyframe, one per inserted loop and one more when it is removed again
+    # iSAM2 updates: one per keyframe, one per inserted loop and one more when it is removed again, one per
+    # re-expression of the early wheel factors (backend/wheel_recalibration.py)
     inserted = [r for r in backend.loops.records if r.factor_id is not None]
     removed = sum(r.reason == "inconsistent" for r in inserted)
-    assert len(backend.graph.update_seconds) == len(items) + len(inserted) + removed
+    assert len(backend.graph.update_seconds) == len(items) + len(inserted) + removed + backend.recalibration.updates
 
 
 def test_degenerate_corridor_match_is_inflated_along_the_axis():
