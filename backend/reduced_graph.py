@@ -243,8 +243,9 @@ class ReducedGraph:
     def _graph_may_be_off(self, a: int, b: int, pose_b, corr) -> bool:
         """Whether the graph may be off by the correction ``corr`` (x, y, yaw in b's frame) between
         nodes a and b: its chi2 (3 dof, in ``map``) under the sum of their iSAM2 marginal covariances
-        (world) is within ``fuse_chi2``. The sum bounds the relative uncertainty (their correlation
-        only shrinks it), so a graph unsure there (a loop not yet closed) allows the correction."""
+        (world) is within ``fuse_chi2``. The sum over-states the relative uncertainty of two nodes whose
+        estimates are positively correlated (as on a shared chain; first order, the yaw's lever arm
+        ignored), so a graph unsure there (a loop not yet closed) allows the correction."""
         c, s = np.cos(pose_b[2]), np.sin(pose_b[2])
         err = np.array([c * corr[0] - s * corr[1], s * corr[0] + c * corr[1], corr[2]])
         cov = self.graph.marginal_covariance(a, world=True) + self.graph.marginal_covariance(b, world=True)
