@@ -240,6 +240,7 @@ class GraphBackend:
         except ValueError as exc:   # a keyframe lost its graph update: stay on the full graph
             self.switch_refused = str(exc)
             return
+        self.online.recalibration.stop("the reduced graph took over before the wheel scale settled")
         if self._keyframe_xy is not None:
             self.set_scan_source(self._keyframe_xy)
 

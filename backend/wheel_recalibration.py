@@ -9,7 +9,7 @@ So until the scale has *settled* (1-sigma <= ``SETTLED_SIGMA``) every wheel fact
 its uncalibrated increment; whenever the applied k_t has moved by more than ``STEP`` from the one a
 remembered factor was built with, that factor is removed from iSAM2 and added again with the new
 k_t (and its variance), in one extra update; once settled, a last re-expression and the memory is
-freed (docs/backend.md "Wheel calibration"). Only the translation scale: the yaw scale, estimated
+freed (docs/backend.md "Wheel calibration"); also when the reduced graph takes over the full graph first. Only the translation scale: the yaw scale, estimated
 from ICP turns that over-rotate, is biased (+0.3..0.9 %) and applying the true one from the start
 did not help (same section).
 
@@ -104,6 +104,13 @@ class WheelRecalibration:
         if settled:
             self.remembered, self.settled_scale = [], kt
         return len(due)
+
+    def stop(self, reason: str) -> None:
+        """Forget the remembered factors (the full graph was handed over: its factors are no longer
+        the ones remembered); ``reason`` is reported unless the scale had settled already."""
+        if self.active and self.remembered:
+            self.given_up = reason
+        self.remembered = []
 
     def report(self) -> dict:
         return {"recalibrated_wheel_factors": self.recalibrated, "recalibration_updates": self.updates,

@@ -63,6 +63,11 @@ def test_unknown_scales_and_a_scale_that_never_settles(monkeypatch):
     backend = OnlineBackend()
     _drive(backend, [(1.0, 0.0)] * 8)
     assert backend.recalibration.given_up and not backend.recalibration.remembered
+    backend = OnlineBackend()
+    _drive(backend, [(1.0, 0.0)] * 3)
+    backend.recalibration.stop("handed over")                  # the reduced graph took over: nothing kept
+    assert backend.recalibration.given_up == "handed over" and not backend.recalibration.remembered
+    assert backend.recalibration.on_keyframe((1.01, 1e-6)) == 0
     off = OnlineBackend(BackendConfig.model_validate({"graph": {"recalibrate_wheel_factors": False}}))
     _drive(off, [(1.0, 0.0)] * 5 + [(1.01, 1e-6)])
     assert off.recalibration.recalibrated == 0
