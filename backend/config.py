@@ -190,6 +190,8 @@ class ReducedGraphConfig(Strict):
     max_correction: float = Field(0.1, gt=0, description="m the registration may move the keyframe from the prediction")
     max_correction_angle: float = Field(0.05, gt=0, description="rad the registration may turn it")
     fuse_chi2: float = Field(16.27, gt=0, description="chi2 (3 dof) between a new edge and the one it is fused with")
+    refuse_implausible: bool = Field(
+        False, description="a too-large correction the graph's uncertainty cannot explain chains instead of making a node")
     chain_distance: float = Field(1.0, ge=0, description="m of travel a keyframe refused by every near node may "
                                   "stay on the odometry chain from the last node instead of becoming one (0 = never)")
     chain_angle: float = Field(0.5, gt=0, description="rad the chain may turn")

@@ -227,7 +227,7 @@ class ReducedGraph:
         corr = r - guess
         corr[2] = wrap_angle(corr[2])
         if np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(corr[2]) > cfg.max_correction_angle:
-            if self._graph_may_be_off(a, b, poses[b], corr):
+            if not cfg.refuse_implausible or self._graph_may_be_off(a, b, poses[b], corr):
                 self.outcomes["refused_correction"] += 1
                 return None, False
             self.outcomes["refused_implausible"] += 1

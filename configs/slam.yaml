@@ -221,8 +221,8 @@ backend:
     # On by default with a budget: the full graph (every keyframe a node, the same bytes as enabled: false)
     # until it holds full_graph_nodes nodes, then keyframes attach. 1000 = 2.7 round trips of the 200 s
     # corridor: the 200 s corridor (372 keyframes) and the 120 s demo never reach it; the 30-minute
-    # repeated route then holds 1037 nodes instead of 3446 (with the odometry chain and the implausible
-    # corrections below; 1071 before those), final ATE 0.042-0.061 m per 5-minute window.
+    # repeated route then holds 1111 nodes instead of 3446 (with the odometry chain below), final ATE
+    # 0.039-0.071 m per 5-minute window.
     # docs/performance.md "Bounded memory", "Memory over 60 minutes", "Reduced graph: implausible corrections".
     enabled: true
     full_graph_nodes: 1000
@@ -237,15 +237,18 @@ backend:
     recent_merge_distance: 0.1
     recent_merge_angle: 0.1
     # Attach only where the graph already agrees with the scans (engineering choice, ~2 sigma of a
-    # registration). A larger correction is a loop still to close (the keyframe becomes a node the loop
-    # closer sees) only where the graph is unsure enough to be that far off: its chi2 (3 dof) under the
-    # two nodes' summed iSAM2 marginals within fuse_chi2; beyond that it is refused_implausible (the
-    # registration or the keyframe's offset is off: on the 30-minute repeated route mostly ~1 m corridor
-    # aliases) and may chain. docs/backend.md "Reduced pose graph", docs/performance.md "Reduced graph:
-    # implausible corrections".
+    # registration). A larger correction is a loop still to close: the keyframe becomes a node the loop
+    # closer sees.
     max_correction: 0.1
     max_correction_angle: 0.05
     fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
+    # true: such a correction makes a node only where the graph is unsure enough to be that far off (chi2,
+    # 3 dof, under the two nodes' summed iSAM2 marginals within fuse_chi2); beyond that it is
+    # refused_implausible (on the 30-minute route mostly ~1 m corridor aliases) and may chain. Off: it halves
+    # the new nodes of 30 minutes (111 -> 58, ATE 0.0534 -> 0.0516 m) but saves 10 of 1129 nodes over 60
+    # minutes at ATE 0.0470 -> 0.0561 m (one 5-minute window 0.063 -> 0.104 m), with the same RSS.
+    # docs/backend.md "Reduced pose graph", docs/performance.md "Reduced graph: implausible corrections".
+    refuse_implausible: false
     # A keyframe in mapped ground (a node within merge range) whose attachment is refused (not for a
     # correction that may be a loop to close) stays on the odometry chain from the previous keyframe's node
     # (offset = the composed ICP/wheel increment and its covariance) until the chain has run chain_distance

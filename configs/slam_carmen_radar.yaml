@@ -237,6 +237,7 @@ backend:
     max_correction: 0.1
     max_correction_angle: 0.05
     fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
+    refuse_implausible: false  # as configs/slam.yaml (off: measured there)
     chain_distance: 1.0        # as slam.yaml (the odometry chain of a refused keyframe in mapped ground)
     chain_angle: 0.5
   memory:

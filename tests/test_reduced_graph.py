@@ -62,9 +62,10 @@ def _laps(laps: int, seed: int = 4, yaw_bias: float = 0.0) -> tuple[list[Keyfram
     return items, truth
 
 
-def _backend(reduced: bool) -> GraphBackend:
+def _backend(reduced: bool, refuse_implausible: bool = False) -> GraphBackend:
     cfg = load_backend_config()
-    rg = cfg.reduced_graph.model_copy(update={"enabled": reduced, "full_graph_nodes": 0})   # from the first keyframe
+    rg = cfg.reduced_graph.model_copy(update={"enabled": reduced, "full_graph_nodes": 0,    # from the first keyframe
+                                              "refuse_implausible": refuse_implausible})
     return GraphBackend(cfg.model_copy(update={"reduced_graph": rg}))
 
 
@@ -260,7 +261,7 @@ def test_the_chain_ends_after_chain_distance_and_is_off_at_zero():
     refuse = set(range(LAP + 1, 2 * LAP + 1))
     nodes, outcomes = {}, {}
     for dist, correction in ((1.0, 0.0), (0.0, 0.0), (1.0, 1.0), (1.0, 0.2)):
-        backend = _backend(True)
+        backend = _backend(True, refuse_implausible=True)
         rg = backend.config.reduced_graph.model_copy(update={"chain_distance": dist})
         backend.reduced.config = rg
         _drive_refusing(backend, items, refuse, correction)
@@ -278,12 +279,16 @@ def test_the_chain_ends_after_chain_distance_and_is_off_at_zero():
 def test_a_repeated_drive_with_aliased_registrations_adds_no_node_after_the_first_lap():
     """Three laps with heading drift (1.5 mrad per keyframe; the loop closer closes lap 1) and every
     fourth registration of laps 2 and 3 accepted 1 m off along the node's x (the corridor's aliasing
-    measured on the 30-minute run; the graph, closed, is far surer of those places than 1 m): those
-    keyframes stay on the odometry chain, the next one attaches again, so the node count after lap 3 is
+    measured on the 30-minute run; the graph, closed, is far surer of those places than 1 m): with
+    ``refuse_implausible`` (off by default, where each becomes a node) those keyframes stay on the odometry chain, the next one attaches again, so the node count after lap 3 is
     the one after lap 1 (the rule before made each of the 32 a node); the poses follow the truth."""
     items, truth = _laps(3, seed=4, yaw_bias=0.0015)
-    backend = _backend(True)
     alias = set(range(LAP + 2, 3 * LAP + 1, 4))
+    default = _backend(True)                       # refuse_implausible off (the default): each alias a node
+    _drive_refusing(default, items, alias, correction=1.0)
+    assert default.reduced.outcomes["refused_correction"] == len(alias) and "refused_implausible" not in default.reduced.outcomes
+    assert sum(k > LAP for k in default.reduced.node_keyframe) >= len(alias) - 2
+    backend = _backend(True, refuse_implausible=True)
     _drive_refusing(backend, items, alias, correction=1.0)
     red = backend.reduced
     assert red.outcomes["refused_implausible"] == len(alias) and red.outcomes["chained"] >= len(alias) - 2, red.outcomes
@@ -299,7 +304,7 @@ def test_a_false_large_registration_does_not_move_the_graph():
     ends within 5 mm of where it ends without the false registrations."""
     items, _ = _laps(2, seed=7)
     items = items[:LAP + 30]
-    clean, false = _backend(True), _backend(True)
+    clean, false = _backend(True, refuse_implausible=True), _backend(True, refuse_implausible=True)
     _drive_refusing(clean, items, set())
     refuse = {LAP + 10, LAP + 11, LAP + 12}
     expected = _drive_refusing(false, items, refuse, correction=1.0)
