@@ -169,16 +169,37 @@ class OccupancyGrid:
         ok &= ~far
         return origins[ok], ends[ok], hit[ok]
 
-    def _apply(self, kf: _Keyframe, sign: float, count: bool = False) -> None:
-        """Add (sign +1) or subtract (-1) the contribution of ``kf`` at ``kf.pose``, computed now."""
-        origins, ends, hit = self._filter(kf.rays(), kf.model, count)
-        cells, values = ray_contribution(se2_apply(kf.pose, origins), se2_apply(kf.pose, ends), hit, kf.model,
-                                         self.config)
+    def draw(self, pose, rays: Rays, model: RayModel, sign: float = 1.0, count: bool = False) -> None:
+        """Add (``sign`` +1) or subtract (-1) the contribution of ``rays`` (base_link, as for
+        :meth:`integrate_rays`) drawn at ``pose`` (x m, y m, yaw rad in ``map``), computed now.
+
+        The stateless primitive every drawing goes through: the grid remembers nothing of it, so a
+        caller that keeps its keyframes' poses elsewhere (:class:`~mmwave_slam.mapping.slam_map.SlamMap`)
+        undraws one by calling it again with the same rays, model and pose and ``sign=-1``. ``count``:
+        count the dropped rays in :attr:`dropped` (the first drawing of a keyframe only).
+        """
+        pose = np.asarray(pose, dtype=np.float64).reshape(3)
+        if not np.isfinite(pose).all():
+            raise ValueError(f"keyframe pose must be finite, got {pose.tolist()}")
+        origins, ends, hit = self._filter(rays, model, count)
+        cells, values = ray_contribution(se2_apply(pose, origins), se2_apply(pose, ends), hit, model, self.config)
         if len(cells) == 0:
             return
         i, j = unpack(cells)
         self._ensure(i, j)
         self._sum[i - self._i0, j - self._j0] += sign * values     # keys are unique per keyframe
+
+    def moved(self, drawn: np.ndarray, new: np.ndarray) -> np.ndarray:
+        """Whether keyframes drawn at poses ``drawn`` ((N, 3) or (3,)) moved to ``new`` more than
+        ``pose_threshold`` m or turned more than ``angle_threshold`` rad: those are re-drawn."""
+        drawn, new = np.asarray(drawn, dtype=np.float64), np.asarray(new, dtype=np.float64)
+        dyaw = np.abs((new[..., 2] - drawn[..., 2] + np.pi) % (2 * np.pi) - np.pi)
+        near = np.hypot(new[..., 0] - drawn[..., 0], new[..., 1] - drawn[..., 1]) <= self.config.pose_threshold
+        return ~(near & (dyaw <= self.config.angle_threshold))
+
+    def _apply(self, kf: _Keyframe, sign: float, count: bool = False) -> None:
+        """Add (sign +1) or subtract (-1) the contribution of ``kf`` at ``kf.pose``, computed now."""
+        self.draw(kf.pose, kf.rays(), kf.model, sign, count)
 
     # --- integration -------------------------------------------------------------------------
     def integrate_rays(self, pose, origins: np.ndarray, ends: np.ndarray, hit: np.ndarray,
@@ -254,8 +275,7 @@ class OccupancyGrid:
         for kid, new in poses.items():
             kf = self._keyframes[kid]
             new = np.asarray(new, dtype=np.float64).reshape(3)
-            dyaw = abs((new[2] - kf.pose[2] + np.pi) % (2 * np.pi) - np.pi)
-            if np.hypot(*(new[:2] - kf.pose[:2])) <= self.config.pose_threshold and dyaw <= self.config.angle_threshold:
+            if not self.moved(kf.pose, new):
                 continue
             self._apply(kf, -1.0)
             kf.pose = new.copy()

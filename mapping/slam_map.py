@@ -41,6 +41,8 @@ from mmwave_slam.mapping.map_io import save_map
 
 
 NEW, DRAWN, MOVED = 1.0, 2.0, 3.0   # row state: recorded not drawn / drawn / drawn, moved since (0: no keyframe)
+POSE, STATE, DRAWN_AT = slice(0, 3), 3, slice(4, 7)   # row columns: newest pose, state, pose drawn at (NaN: never)
+WIDTH = 7
 
 
 class SlamMap:
@@ -54,12 +56,14 @@ class SlamMap:
         self._pipeline = None
         self.redrawn = 0        # keyframes re-drawn at a moved pose (update_poses)
         self.draws = 0          # keyframe drawings in total (new + re-drawn): the work done
-        self._rows = SpillRows(4, chunk, prefix="mmwave-map-")   # per row: x, y, yaw (newest pose), state
+        self._rows = SpillRows(WIDTH, chunk, prefix="mmwave-map-")   # per row: see POSE, STATE, DRAWN_AT
         self._seq = 0                           # keys 0 .. _seq - 1 are rows 0 .. _seq - 1
         self._other: dict[int, int] = {}        # any other key -> its row
         self._keys_of: dict[int, int] = {}      # row -> key for the rows in _other
         self._n_new = 0                         # rows in state NEW
         self._n_moved = 0                       # rows in state MOVED
+        self._lo = 0                            # rows below are all DRAWN (flush reads from here)
+        self._undraw: dict[int, Callable[[], MergedScan]] = {}   # drawn key recorded again -> the scan it is drawn with
 
     def attach(self, pipeline) -> "SlamMap":
         """Register this map's listeners on a SlamPipeline; returns self."""
@@ -105,6 +109,8 @@ class SlamMap:
             raise ValueError(f"keyframe pose must be finite, got {pose.tolist()}")
         row = self._row(key)
         if row is not None:                     # recorded before: newest pose, drawn (again) when read
+            if key not in self._undraw and np.isfinite(self._rows.row(row)[DRAWN_AT]).all():
+                self._undraw[key] = self._scan_of(key)    # its drawing is undone with the scan it was drawn with
             self._set_state(np.array([row]), NEW, pose[None])
             return
         row = len(self._rows)
@@ -112,7 +118,7 @@ class SlamMap:
             self._seq += 1
         else:
             self._other[key], self._keys_of[row] = row, key
-        self._rows.append((pose[0], pose[1], pose[2], NEW))
+        self._rows.append((pose[0], pose[1], pose[2], NEW, np.nan, np.nan, np.nan))
         self._n_new += 1
 
     def on_poses_changed(self, poses: dict[int, np.ndarray]) -> None:
@@ -131,23 +137,36 @@ class SlamMap:
         self._set_state(rows[known], None, new)
 
     def flush(self) -> None:
-        """Do the pending drawing: re-draw moved keyframes, then draw the new ones."""
+        """Do the pending drawing: re-draw moved keyframes (those moved beyond the grid's thresholds
+        since they were drawn, in row order), then draw the new ones (in row order)."""
         if not self.pending:
             return
-        table = self._rows.array()
+        lo = self._lo
+        table = self._rows.array(lo)
+        grid = self._grid
         if self._n_moved:
-            moved = np.flatnonzero(table[:, 3] == MOVED)
-            n = len(self._grid.update_poses({self._key(r): table[r, :3].copy() for r in moved}))
-            self.redrawn += n
-            self.draws += n
-        new = np.flatnonzero(table[:, 3] == NEW)
+            moved = np.flatnonzero(table[:, STATE] == MOVED)
+            moved = moved[grid.moved(table[moved, DRAWN_AT], table[moved, POSE])]
+            for r in moved:
+                scan = self._scan_of(self._key(lo + r))()
+                _draw(grid, table[r, DRAWN_AT], scan, self.config, -1.0)
+                _draw(grid, table[r, POSE], scan, self.config, +1.0)
+                table[r, DRAWN_AT] = table[r, POSE]
+            self.redrawn += len(moved)
+            self.draws += len(moved)
+        new = np.flatnonzero(table[:, STATE] == NEW)
         for r in new:
-            key = self._key(r)
-            _draw(self._grid, key, table[r, :3].copy(), self._scan_of(key), self.config)
+            key = self._key(lo + r)
+            if np.isfinite(table[r, DRAWN_AT]).all():      # drawn before (recorded again): undo that drawing
+                _draw(grid, table[r, DRAWN_AT], self._undraw.pop(key, self._scan_of(key))(), self.config, -1.0)
+            _draw(grid, table[r, POSE], self._scan_of(key)(), self.config, +1.0, first=True)
+            table[r, DRAWN_AT] = table[r, POSE]
         self.draws += len(new)
-        table[:, 3] = np.where(table[:, 3] > 0, DRAWN, 0.0)
-        self._rows.assign(0, table)
+        table[:, STATE] = np.where(table[:, STATE] > 0, DRAWN, 0.0)
+        self._rows.assign(lo, table)
         self._n_new = self._n_moved = 0
+        self._lo = len(self._rows)
+        self._undraw.clear()
 
     def redraw(self, poses: dict[int, np.ndarray]) -> OccupancyGrid:
         """A new grid with every keyframe drawn at ``poses`` (keys missing there are left out);
@@ -156,8 +175,23 @@ class SlamMap:
         for r in range(len(self._rows)):
             key = self._key(r)
             if key in poses:
-                _draw(grid, key, poses[key], self._scan_of(key), self.config)
+                _draw(grid, poses[key], self._scan_of(key)(), self.config, +1.0, first=True)
         return grid
+
+    def drawn_pose(self, key: int) -> np.ndarray:
+        """The pose (x, y, yaw) keyframe ``key`` is drawn at in :attr:`grid` now (pending work is not
+        done: read :attr:`grid` first for the newest); KeyError for a key never drawn."""
+        row = self._row(key)
+        pose = None if row is None else self._rows.row(row)[DRAWN_AT]
+        if pose is None or not np.isfinite(pose).all():
+            raise KeyError(key)
+        return pose
+
+    @property
+    def drawn_keys(self) -> list[int]:
+        """Keys drawn in :attr:`grid` now, in row order (reads every row: for checks, not per frame)."""
+        drawn = np.isfinite(self._rows.column(DRAWN_AT)).all(axis=1)
+        return [self._key(r) for r in np.flatnonzero(drawn)]
 
     def save(self, stem: str | Path, grid: OccupancyGrid | None = None) -> Path:
         """Write ``<stem>.pgm/.yaml/.png`` (map_server) of this map (or ``grid``); returns the yaml path.
@@ -189,23 +223,25 @@ class SlamMap:
         pose update (NEW stays NEW, a drawn keyframe becomes MOVED)."""
         lo, hi = int(rows.min()), int(rows.max()) + 1
         block = self._rows.array(lo, hi)
-        old = block[rows - lo, 3]
+        old = block[rows - lo, STATE]
         new = np.full(len(rows), state) if state is not None else np.where(old == NEW, NEW, MOVED)
         self._n_new += int(np.count_nonzero(new == NEW) - np.count_nonzero(old == NEW))
         self._n_moved += int(np.count_nonzero(new == MOVED) - np.count_nonzero(old == MOVED))
-        block[rows - lo, :3] = poses
-        block[rows - lo, 3] = new
+        block[rows - lo, POSE] = poses
+        block[rows - lo, STATE] = new
         self._rows.assign(lo, block)
+        self._lo = min(self._lo, lo)
 
 
-def _draw(grid: OccupancyGrid, key: int, pose, scan: Callable[[], MergedScan], config: MappingConfig) -> None:
-    """Draw keyframe ``key`` at ``pose``; the grid calls back for the rays when it re-draws it."""
-    first = scan()
-    laser = bool((first.radar < 0).any())
-    if not laser and config.grid.skip_moving:
-        grid.dropped["moving"] += int(np.count_nonzero(first.moving))
-    grid.integrate_source(pose, lambda: _rays(scan(), config), config.grid.laser if laser else config.grid.radar,
-                          key)
+def _draw(grid: OccupancyGrid, pose, scan: MergedScan, config: MappingConfig, sign: float,
+          first: bool = False) -> None:
+    """Add (``sign`` +1) or undo (-1) a keyframe scan's drawing at ``pose`` (the grid's stateless
+    :meth:`~mmwave_slam.mapping.grid.OccupancyGrid.draw`); ``first``: its first drawing, whose dropped
+    points are counted in ``grid.dropped``. A scan with laser points uses ``config.grid.laser``."""
+    laser = bool((scan.radar < 0).any())
+    if first and not laser and config.grid.skip_moving:
+        grid.dropped["moving"] += int(np.count_nonzero(scan.moving))
+    grid.draw(pose, _rays(scan, config), config.grid.laser if laser else config.grid.radar, sign, count=first)
 
 
 def _rays(scan: MergedScan, config: MappingConfig) -> Rays:

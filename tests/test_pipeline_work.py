@@ -51,7 +51,8 @@ def test_deferred_map_draws_each_keyframe_once_and_equals_a_fresh_drawing():
     smap.on_poses_changed({2: final[2] + [0.5, 0.0, 0.0], 3: final[3] + [0.005, 0.0, 0.0]})
     _ = smap.grid
     assert smap.redrawn == 1 and smap.draws == 11
-    np.testing.assert_allclose(smap.grid.pose(2), final[2] + [0.5, 0.0, 0.0])
+    _ = smap.grid
+    np.testing.assert_allclose(smap.drawn_pose(2), final[2] + [0.5, 0.0, 0.0])
 
 
 def test_map_lines_fit_only_partners_and_match_the_full_fit():
@@ -112,14 +113,15 @@ def test_map_rows_spill_and_draw_the_same_grid():
     small, big = _fed_map(2, scans, poses), _fed_map(4096, scans, poses)
     assert small._rows.ram_base > 0 and len(small) == 31 and small.pending == big.pending > 0
     a, b = small.grid, big.grid
-    assert np.array_equal(a._sum, b._sum) and a.keyframe_ids == b.keyframe_ids
-    assert all(np.array_equal(a.pose(k), b.pose(k)) for k in a.keyframe_ids)
+    assert np.array_equal(a._sum, b._sum) and small.drawn_keys == big.drawn_keys
+    assert all(np.array_equal(small.drawn_pose(k), big.drawn_pose(k)) for k in small.drawn_keys)
     assert (small.draws, small.redrawn) == (big.draws, big.redrawn) and small.pending == 0
     final = {j: poses[j] + np.array([0.02, -0.01, 0.004]) * 29 for j in range(30)}
     final[4], final[100] = poses[4] + [0.3, 0.0, 0.0], np.array([1.1, 2.0, 0.3])
     fresh = small.redraw(final)
-    assert sorted(fresh.keyframe_ids) == sorted(a.keyframe_ids)
-    np.testing.assert_allclose(a.pose(4), final[4])
-    np.testing.assert_allclose(a.pose(100), final[100])
-    np.testing.assert_allclose(a.pose(20), final[20])     # pending since the read: drawn at its newest pose
+    assert sorted(small.drawn_keys) == sorted(final)
+    np.testing.assert_allclose(a.lookup(_probe()), fresh.lookup(_probe()), atol=1e-9)
+    np.testing.assert_allclose(small.drawn_pose(4), final[4])
+    np.testing.assert_allclose(small.drawn_pose(100), final[100])
+    np.testing.assert_allclose(small.drawn_pose(20), final[20])     # pending since the read: drawn at its newest pose
     assert set(small.scans) == {100, 4}                   # the pipeline's keys keep no per-key reader
