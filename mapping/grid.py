@@ -11,13 +11,19 @@ cell) and adds ``l_occupied`` at the return's cell. A ray without a return frees
 ``miss_clears`` (a lidar max-range beam, up to ``miss_range``); a radar reports no misses and its
 silence is not free space (``miss_clears: false``).
 
-Keyframes and clamping: a keyframe's contribution (sparse cells + summed log-odds) is NOT kept (it
-is ~2-5x the size of the scan): only the pose it is drawn at and a ray source. When
-:meth:`OccupancyGrid.update_poses` moves a keyframe by more than ``pose_threshold`` /
-``angle_threshold``, its contribution at the old pose is recomputed from the rays (the same
-deterministic computation, so the same cells and values) and subtracted, and the new one added.
-The ray source is the rays given to :meth:`OccupancyGrid.integrate_rays`, or a callable
-(:meth:`OccupancyGrid.integrate_source`) that rebuilds them, e.g. from a keyframe store on disk. The grid stores the
+Drawing: every drawing goes through the stateless :meth:`OccupancyGrid.draw` (rays at a pose, added
+with sign +1 or subtracted with -1); the grid keeps nothing of it. A keyframe's contribution (sparse
+cells + summed log-odds, ~2-5x the size of the scan) is never kept: to move a keyframe, its
+contribution at the old pose is recomputed from the rays (the same deterministic computation, so the
+same cells and values) and subtracted, and the new one added, when it moved by more than
+``pose_threshold`` / ``angle_threshold`` (:meth:`OccupancyGrid.moved`).
+
+Keyframe ids: the convenience API (:meth:`OccupancyGrid.integrate`, ``integrate_rays``,
+``integrate_source``, ``remove``, ``update_poses``, ``keyframe_ids``, ``pose``) keeps per id the pose
+it is drawn at and a ray source (~300 B a keyframe, in RAM): the rays given to ``integrate_rays``, or a
+callable (``integrate_source``) that rebuilds them, e.g. from a keyframe store on disk. A caller with
+many keyframes keeps those itself and calls :meth:`OccupancyGrid.draw` (the SLAM map keeps them in a
+scratch-file table, :class:`~mmwave_slam.mapping.slam_map.SlamMap`). The grid stores the
 UNCLAMPED sum of all contributions; ``l_min`` / ``l_max`` clamp it when it is read. The sum is
 therefore independent of the order of integration and removal, and an incremental update equals a
 full redraw exactly (up to float rounding). The price: a cell seen free very often needs as many

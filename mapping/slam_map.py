@@ -3,27 +3,34 @@
 :class:`SlamMap` listens to a :class:`~mmwave_slam.backend.pipeline.SlamPipeline`: each new
 keyframe's scan is drawn at its graph pose, and when the graph moves keyframes (a loop closed, or
 the periodic refresh) only those that moved beyond the grid's thresholds are re-drawn
-(:meth:`~mmwave_slam.mapping.grid.OccupancyGrid.update_poses`). Radar points are rays from their
+(:meth:`~mmwave_slam.mapping.grid.OccupancyGrid.moved`). Radar points are rays from their
 radar (``config.grid.radar``); laser points (radar index -1) use ``config.grid.laser`` but carry
 only their returns. Poses (x m, y m, yaw rad) of base_link in ``map``; scans in base_link.
 
 Scans are not kept here: attached to a pipeline, the map reads a keyframe's scan from the
 pipeline's scan store whenever it draws it (``SlamPipeline.keyframe_scan``); a scan given to
-:meth:`SlamMap.add` directly is kept in memory. The grid keeps no per-keyframe contribution either
-(it recomputes it from the scan to re-draw), so the map's memory is the grid and a pose per keyframe.
+:meth:`SlamMap.add` directly is kept in memory. Nor does the grid keep anything per keyframe: the map
+draws and undraws through the grid's stateless :meth:`~mmwave_slam.mapping.grid.OccupancyGrid.draw`
+(recomputing a contribution from the scan to undo it) and keeps the pose each keyframe is drawn at
+itself, so the map's RAM is the grid array (its area) and a bounded table, whatever the run's length
+and however often the map is read.
 
 Drawing is deferred: the listeners only record scans and poses, and the work is done when the
 grid is read (:attr:`SlamMap.grid`, :meth:`SlamMap.save`). A reader therefore always sees every
-keyframe at its newest pose, while an offline run that reads the map once draws each keyframe
+keyframe at its newest pose (up to the grid's re-draw thresholds: a drawn keyframe moved by less
+stays where it was drawn), while an offline run that reads the map once draws each keyframe
 once instead of once per loop closure (docs/performance.md "Pipeline profile").
 
-Per keyframe the map keeps one float64 row (x, y, yaw, state) in a
+Per keyframe the map keeps one float64 row (x, y, yaw, state, drawn x, drawn y, drawn yaw) in a
 :class:`~mmwave_slam.backend.spill_rows.SpillRows` table (old rows in a scratch file, RAM bounded on
-a run of any length; a pose notification rewrites the rows it moves): the newest pose of a keyframe
-not drawn yet, or of a drawn one that moved since the last drawing. Keys 0, 1, ... added in order
-(the pipeline's) are their own row; another key gets a row through a small dict. Only scans given to
-:meth:`SlamMap.add` directly are kept per key (in :attr:`SlamMap.scans`). Pending keyframes are
-drawn in row order (= key order for the pipeline, as the insertion order before).
+a run of any length; a pose notification rewrites the rows it moves): the newest pose, the state
+(not drawn yet / drawn / drawn and moved since) and the pose it is drawn at (NaN before its first
+drawing). A read loads the rows from the oldest one with pending work on. Keys 0, 1, ... added in
+order (the pipeline's) are their own row; another key gets a row through a small dict. Only scans
+given to :meth:`SlamMap.add` directly are kept per key (in :attr:`SlamMap.scans`), and, until the
+next read, the scan a drawn key recorded again was drawn with. Pending keyframes are drawn in row
+order (= key order for the pipeline, as the insertion order before): first the moved ones
+re-drawn, then the new ones.
 """
 
 from __future__ import annotations
@@ -54,7 +61,7 @@ class SlamMap:
         #: scans given to :meth:`add` directly (key -> callable); keys from the attached pipeline read its store
         self.scans: dict[int, Callable[[], MergedScan]] = {}
         self._pipeline = None
-        self.redrawn = 0        # keyframes re-drawn at a moved pose (update_poses)
+        self.redrawn = 0        # keyframes re-drawn at a moved pose (moved beyond the grid's thresholds)
         self.draws = 0          # keyframe drawings in total (new + re-drawn): the work done
         self._rows = SpillRows(WIDTH, chunk, prefix="mmwave-map-")   # per row: see POSE, STATE, DRAWN_AT
         self._seq = 0                           # keys 0 .. _seq - 1 are rows 0 .. _seq - 1
