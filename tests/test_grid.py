@@ -148,3 +148,23 @@ def test_config_defaults_match_the_yaml():
     cfg = load_mapping_config()
     assert cfg.grid.resolution == 0.05 and cfg.grid.radar.miss_clears is False
     assert cfg.export.occupied_thresh == 0.65 and cfg.export.free_thresh == 0.196
+
+
+def test_stateless_draw_equals_the_keyframe_api_and_undraws_exactly():
+    rng = np.random.default_rng(11)
+    cfg = load_mapping_config().grid
+    s, pose = random_scan(rng), np.array([0.5, -0.3, 0.4])
+    keyed = OccupancyGrid(cfg)
+    keyed.integrate_rays(pose, s.origin, s.points, np.ones(len(s), bool), cfg.radar, 7)
+    free = OccupancyGrid(cfg)
+    free.draw(pose, (s.origin, s.points, np.ones(len(s), bool)), cfg.radar, +1.0, count=True)
+    assert np.array_equal(free._sum, keyed._sum) and free.dropped == keyed.dropped and free.keyframe_ids == []
+    free.draw(pose, (s.origin, s.points, np.ones(len(s), bool)), cfg.radar, -1.0)
+    assert np.abs(free._sum).max() < 1e-12 and free.dropped == keyed.dropped
+    with pytest.raises(ValueError, match="finite"):
+        free.draw([0.0, np.nan, 0.0], (s.origin, s.points, np.ones(len(s), bool)), cfg.radar)
+    # the re-draw test, vectorized: 2 cm / 0.5 deg (inclusive) are not a move, yaw wraps
+    drawn = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, np.pi - 0.001], [1.0, 1.0, 0.0]])
+    new = np.array([[0.02, 0.0, 0.0], [0.0, 0.021, 0.0], [0.0, 0.0, -np.pi + 0.001], [1.0, 1.0, 0.0088]])
+    assert keyed.moved(drawn, new).tolist() == [False, True, False, True]
+    assert not keyed.moved(drawn[0], new[0]) and keyed.moved(drawn[1], new[1])
