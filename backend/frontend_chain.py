@@ -18,6 +18,7 @@ import math
 import time
 from collections import Counter
 from dataclasses import replace
+from typing import Callable
 
 import numpy as np
 
@@ -68,6 +69,9 @@ class FrontendChain:
         self.drops: Counter = Counter()       # events / frames / candidates not used, by reason
         self._merge_ms = 0.0
         self._frames_in_candidate: list[int] = []
+        #: called with each new merged frame's row before that frame can close a candidate (its ICP):
+        #: the SLAM pipeline runs the previous keyframe's deferred graph work there
+        self.on_frame: Callable[[int], None] | None = None
         self._warm_up(sigma)
 
     # --- events ------------------------------------------------------------------------------
@@ -143,6 +147,8 @@ class FrontendChain:
             except ValueError:
                 odom = None
             row = self.frames.append(FrameRecord(scan.t, odom, len(self.candidates), lat))
+            if self.on_frame is not None:
+                self.on_frame(row)
             closed = self.accumulator.add(scan)
             if closed is not None:
                 out += self._candidate(closed, row)

@@ -10,7 +10,11 @@ of each keyframe run in order on one worker thread, and a keyframe is joined at 
 the event stream - when the L-th keyframe after it is added, or at ``finish``/``pose``/``keyframes``
 - so the results do not depend on the thread timing (the worker alone touches the graph while it
 runs, in keyframe order; the frontend never reads the graph). A keyframe's update is then delivered
-(returned by ``process``, given to listeners) at that join instead of on its own frame. Listeners
+(returned by ``process``, given to listeners) at that join instead of on its own frame. Inline (lag 0,
+a replay as fast as possible) the keyframe's graph update + loop search run on the next merged frame,
+before that frame can close a candidate (``FrontendChain.on_frame``): the same order of work as running
+them at once, so the same bytes, but a candidate's ICP and the previous keyframe's graph work no longer
+add up in one frame's latency (docs/performance.md "Inline keyframe work on the next frame"). Listeners
 (``on_keyframe``, ``on_poses_changed``) let the map follow the graph without this stage importing
 ``mapping``. With ``frontend.icp.replace_map`` the ICP's local map is re-placed at the backend's
 keyframe poses (``backend/map_feedback.py``). Poses are (x m, y m, yaw rad) in ``map``
@@ -57,7 +61,8 @@ class PipelineConfig(Strict):
                               "run on the worker thread when a new one is added (0: on the frame path)")
     keyframe_worker: Literal["auto", "thread", "inline"] = Field(
         "auto", description="where a keyframe's graph update + loop search run: thread = the worker "
-        "(keyframe_lag > 0), inline = on the frame path, auto = thread for a live (real-time) pipeline, "
+        "(keyframe_lag > 0), inline = on the frame path (the merged frame after the candidate's), auto = thread for a "
+        "live (real-time) pipeline, "
         "inline for a replay as fast as possible (two busy threads under one GIL cost more CPU)")
     # 64 decoded scans: a loop submap needs 2 x submap_keyframes + 1 = 13; measured: no CPU change (docs/performance.md)
     scan_cache: int = Field(64, ge=1, description="candidate scans kept decoded in RAM; the others are on disk")
@@ -104,12 +109,16 @@ class SlamPipeline:
         self.final_poses: dict[int, np.ndarray] | None = None
         self._worker: ThreadPoolExecutor | None = None
         self._pending: deque[tuple[Future, Candidate]] = deque()   # on the worker, oldest first
+        self._deferred: deque[tuple[KeyframeInput, Candidate, list | None]] = deque()   # inline, for the next frame
+        self._ready: list[KeyframeUpdate] = []   # inline updates run on a frame, returned by its process()
         self._worker_since_redraw = 0   # the worker's copy of _since_redraw (it alone touches it)
         self.store = ScanStore(cache=config.pipeline.scan_cache)
         self._keyframe_candidate = array("q")     # keyframe key (0, 1, ...) -> candidate index (-1: none)
         self.backend.set_scan_source(lambda key: planar_xy(self.keyframe_scan(key)))
         #: the backend's poses fed back to the ICP's local map (None: ``frontend.icp.replace_map`` off)
         self.map_feedback = MapFeedback.of(config, self.frontend, self.backend, self.lag)
+        if self.lag == 0:
+            self.frontend.on_frame = lambda row: self._ready.extend(self._run_deferred(row))
 
     # --- feeding -----------------------------------------------------------------------------
 
@@ -130,17 +139,21 @@ class SlamPipeline:
             cands = self.frontend.process(event)
         except Exception as exc:  # noqa: BLE001 - bad input is counted, never raised out of process
             self._error("frontend", type(event).__name__, exc)
-            return []
-        return self._candidates(cands)
+            cands = []
+        ready, self._ready = self._ready, []     # inline keyframe work run on this event's frames
+        return ready + self._candidates(cands)
 
     def finish(self) -> dict[int, np.ndarray]:
         """End of data: flush the frontend, add the last candidates, optionally batch-optimize;
         notifies ``on_poses_changed`` with the final poses and returns them (key -> pose)."""
         try:
-            self._candidates(self.frontend.finish())
+            cands = self.frontend.finish()
         except Exception as exc:  # noqa: BLE001
             self._error("frontend", "finish", exc)
+            cands = []
+        self._candidates(cands)
         self._join()
+        self._ready = []        # delivered to the listeners; nothing returns them after the end
         if self._worker is not None:
             self._worker.shutdown()
             self._worker = None
@@ -188,7 +201,7 @@ class SlamPipeline:
         (FrameRecord list) replace the frame records (frontend latencies kept, graph/loop re-measured)."""
         self.frontend.frames = FrameTable.of(frames, FRONTEND_STAGES)
         self.frontend.candidates = CandidateLog.of(candidates, self.config.pipeline.records_in_memory)
-        return self._candidates(list(candidates)) + self._join()
+        return self._candidates(list(candidates), defer=False) + self._join()
 
     # --- reading -----------------------------------------------------------------------------
 
@@ -239,7 +252,11 @@ class SlamPipeline:
 
     # --- internals ---------------------------------------------------------------------------
 
-    def _candidates(self, cands: list[Candidate]) -> list[KeyframeUpdate]:
+    def _candidates(self, cands: list[Candidate], defer: bool = True) -> list[KeyframeUpdate]:
+        """Select keyframes among ``cands``. Inline (lag 0) a keyframe's graph update + loop search run on
+        the next merged frame, before it can close a candidate (:meth:`_run_deferred`), so a candidate's
+        ICP and the previous keyframe's graph work do not add up in one frame; ``defer`` False (a replay of
+        candidates: no frames) runs them at once."""
         out: list[KeyframeUpdate] = []
         for cand in cands:
             if cand.scan is not None and cand.index not in self.store:
@@ -260,23 +277,14 @@ class SlamPipeline:
             fb = self.map_feedback
             lag, near = self.lag, (fb.near(key, cand.t) if fb is not None else None)
             if lag == 0:
-                try:
-                    upd = self.backend.update(item, cand)
-                except Exception as exc:  # noqa: BLE001
-                    self._error("backend", f"candidate {cand.index}", exc)
-                    continue
-                start = time.perf_counter()
-                if fb is not None:
-                    fb.keep(upd.key, fb.estimate(near))
-                estimate_ms = (time.perf_counter() - start) * 1e3
-                self._book(self._frame_of(cand), {"graph": upd.graph_ms + estimate_ms, "loop": upd.loop_ms})
-                out += self._apply(upd)
-                self._feed_map(item.keyframe.key, cand)
+                self._deferred.append((item, cand, near))
+                if not defer:
+                    out += self._run_deferred(self._frame_of(cand))
                 continue
             start = time.perf_counter()
             out += self._join(keep=lag - 1)     # the fixed point: keyframe n - lag is in the graph
             graph_ms = (time.perf_counter() - start) * 1e3
-            self._feed_map(item.keyframe.key, cand)
+            self._feed_map(item.keyframe.key, self._frame_of(cand))
             start = time.perf_counter()
             if self._worker is None:
                 self._worker = ThreadPoolExecutor(1, thread_name_prefix="slam-keyframe")
@@ -284,9 +292,30 @@ class SlamPipeline:
             self._book(self._frame_of(cand), {"graph": graph_ms + (time.perf_counter() - start) * 1e3})
         return out
 
-    def _feed_map(self, key: int, cand: Candidate) -> None:
+    def _run_deferred(self, frame: int | None) -> list[KeyframeUpdate]:
+        """Inline: run the deferred keyframes' graph update + loop search, timed on frame row ``frame``;
+        deliver their updates (listeners) and return them."""
+        out: list[KeyframeUpdate] = []
+        fb = self.map_feedback
+        while self._deferred:
+            item, cand, near = self._deferred.popleft()
+            try:
+                upd = self.backend.update(item, cand)
+            except Exception as exc:  # noqa: BLE001
+                self._error("backend", f"candidate {cand.index}", exc)
+                continue
+            start = time.perf_counter()
+            if fb is not None:
+                fb.keep(upd.key, fb.estimate(near))
+            estimate_ms = (time.perf_counter() - start) * 1e3
+            self._book(frame, {"graph": upd.graph_ms + estimate_ms, "loop": upd.loop_ms})
+            out += self._apply(upd)
+            self._feed_map(item.keyframe.key, frame)
+        return out
+
+    def _feed_map(self, key: int, frame: int | None) -> None:
         """Keyframe ``key`` was added: the feedback's re-placement of the ICP's local map, if any (timed
-        as ICP on the candidate's frame; an error keeps the map as it is)."""
+        as ICP on frame row ``frame``; an error keeps the map as it is)."""
         if self.map_feedback is None:
             return
         start = time.perf_counter()
@@ -294,11 +323,15 @@ class SlamPipeline:
             self.frontend.counts["icp_map_rebuilds"] += int(self.map_feedback.feed(key))
         except Exception as exc:  # noqa: BLE001
             self._error("frontend", "local map", exc)
-        self._book(self._frame_of(cand), {"icp": (time.perf_counter() - start) * 1e3})
+        self._book(frame, {"icp": (time.perf_counter() - start) * 1e3})
 
     def _join(self, keep: int = 0) -> list[KeyframeUpdate]:
-        """Wait for the oldest keyframes on the worker until ``keep`` remain; deliver their updates."""
+        """Wait for the oldest keyframes on the worker until ``keep`` remain; deliver their updates
+        (inline: run the deferred ones, timed on the newest frame)."""
         out: list[KeyframeUpdate] = []
+        if self._deferred:
+            n = len(self.frontend.frames)
+            out += self._run_deferred(n - 1 if n else None)
         while len(self._pending) > keep:
             future, cand = self._pending.popleft()
             try:

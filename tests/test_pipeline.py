@@ -223,3 +223,32 @@ def test_keyframe_worker_auto_is_inline_for_a_replay_and_threaded_when_live() ->
     for worker, lags in (("thread", (3, 3)), ("inline", (0, 0))):
         forced = dataclasses.replace(cfg, pipeline=cfg.pipeline.model_copy(update={"keyframe_worker": worker}))
         assert (SlamPipeline(robot, forced).lag, SlamPipeline(robot, forced, live=True).lag) == lags
+
+
+def test_inline_keyframe_work_runs_on_the_frame_after_its_icp():
+    """Inline (a replay as fast as possible), a keyframe's graph update and loop search run on the
+    merged frame after its candidate's, before that frame can close the next candidate: no frame
+    (but the last, flushed by ``finish``) carries both an ICP registration and graph/loop work, each keyframe's work is on the frame right
+    after its candidate's last one, and the update is returned by that frame's ``process``."""
+    from mmwave_slam.sim.simulator import simulate
+    from mmwave_slam.sim.world import load_world
+
+    robot, world = load_robot("thesis_3radar"), load_world("thesis_corridor")
+    sim = simulate(world, robot, 20.0, seed=1)
+    pipe = SlamPipeline(robot, load_slam_config(), np.random.default_rng(0))
+    assert pipe.lag == 0
+    returned_at: dict[int, int] = {}
+    for event in sim.events:
+        for upd in pipe.process(event):
+            returned_at[upd.key] = len(pipe.frontend.frames) - 1
+    pipe.finish()
+    frames = pipe.frontend.frames
+    icp, graph, loop = (frames.latency_ms(s) for s in ("icp", "graph", "loop"))
+    assert np.count_nonzero(icp) > 20 and np.count_nonzero(graph) > 20 and np.count_nonzero(loop) > 0
+    both = (icp > 0) & ((graph > 0) | (loop > 0))
+    assert not np.any(both[:-1])                              # the last frame: the end of data flushes both
+    assert len(returned_at) == len(pipe.updates) - 1 > 20     # all but the last (run by finish)
+    for upd in pipe.updates:
+        if upd.key in returned_at:
+            own = frames.last_of(pipe._candidate_of(upd.key))
+            assert returned_at[upd.key] == own + 1 and graph[own + 1] > 0
