@@ -212,22 +212,30 @@ class GraphBackend:
     def update(self, item: KeyframeInput, cand: Candidate) -> KeyframeUpdate:
         """Add a selected keyframe (from ``cand``) to the graph, update iSAM2 and search loops.
         Touches only the graph and the loop closer (safe on a worker thread, one at a time)."""
-        kf, icp = item.keyframe, item.icp
+        return self.search(item, cand, self.add(item))
+
+    def add(self, item: KeyframeInput) -> tuple[int | None, float]:
+        """The first half of :meth:`update`: the keyframe's factors and iSAM2 update. Returns what
+        :meth:`search` needs (the reduced graph's node, the ms it took); nothing else may touch the
+        graph in between."""
         start = time.perf_counter()
         self._switch_when_full()
         if self.reduced is None:
             self.online.add(item, search_loops=False)
-            mid = time.perf_counter()
-            loops = self.online.loops.search(kf.key)
+            node = None
         else:
             node = self.reduced.add(item)
-            mid = time.perf_counter()
-            loops = self.reduced.search(node)
-        end = time.perf_counter()
+        return node, (time.perf_counter() - start) * 1e3
+
+    def search(self, item: KeyframeInput, cand: Candidate, added: tuple[int | None, float]) -> KeyframeUpdate:
+        """The second half of :meth:`update`: the loop search of the keyframe :meth:`add` just added."""
+        kf, (node, graph_ms) = item.keyframe, added
+        start = time.perf_counter()
+        loops = self.online.loops.search(kf.key) if self.reduced is None else self.reduced.search(node)
+        loop_ms = (time.perf_counter() - start) * 1e3
         self.trimmer.tick()
-        return KeyframeUpdate(kf.key, cand.index, cand.t, self.latest(), kf, icp, loops,
-                              (mid - start) * 1e3, (end - mid) * 1e3, len(self.graph.update_seconds),
-                              len(self.graph.keys))
+        return KeyframeUpdate(kf.key, cand.index, cand.t, self.latest(), kf, item.icp, loops,
+                              graph_ms, loop_ms, len(self.graph.update_seconds), len(self.graph.keys))
 
     def _switch_when_full(self) -> None:
         """Hand the full graph to a reduced graph once it holds ``reduced_graph.full_graph_nodes`` nodes."""

@@ -109,7 +109,7 @@ class SlamPipeline:
         self.final_poses: dict[int, np.ndarray] | None = None
         self._worker: ThreadPoolExecutor | None = None
         self._pending: deque[tuple[Future, Candidate]] = deque()   # on the worker, oldest first
-        self._deferred: deque[tuple[KeyframeInput, Candidate, list | None]] = deque()   # inline, for the next frame
+        self._deferred: deque[list] = deque()    # inline: [item, cand, near(, added)] for the next frames
         self._ready: list[KeyframeUpdate] = []   # inline updates run on a frame, returned by its process()
         self._worker_since_redraw = 0   # the worker's copy of _since_redraw (it alone touches it)
         self.store = ScanStore(cache=config.pipeline.scan_cache)
@@ -118,7 +118,7 @@ class SlamPipeline:
         #: the backend's poses fed back to the ICP's local map (None: ``frontend.icp.replace_map`` off)
         self.map_feedback = MapFeedback.of(config, self.frontend, self.backend, self.lag)
         if self.lag == 0:
-            self.frontend.on_frame = lambda row: self._ready.extend(self._run_deferred(row))
+            self.frontend.on_frame = lambda row: self._ready.extend(self._run_deferred(row, step=True))
 
     # --- feeding -----------------------------------------------------------------------------
 
@@ -261,6 +261,8 @@ class SlamPipeline:
         for cand in cands:
             if cand.scan is not None and cand.index not in self.store:
                 self.store.put(cand.index, cand.scan)
+            if self._deferred:      # inline: the previous keyframe's work, if unfinished, goes first
+                out += self._run_deferred(self._frame_of(cand))
             try:
                 item = self.backend.select(cand)
             except Exception as exc:  # noqa: BLE001 - a refused candidate is counted, the run goes on
@@ -277,7 +279,7 @@ class SlamPipeline:
             fb = self.map_feedback
             lag, near = self.lag, (fb.near(key, cand.t) if fb is not None else None)
             if lag == 0:
-                self._deferred.append((item, cand, near))
+                self._deferred.append([item, cand, near])
                 if not defer:
                     out += self._run_deferred(self._frame_of(cand))
                 continue
@@ -292,25 +294,36 @@ class SlamPipeline:
             self._book(self._frame_of(cand), {"graph": graph_ms + (time.perf_counter() - start) * 1e3})
         return out
 
-    def _run_deferred(self, frame: int | None) -> list[KeyframeUpdate]:
-        """Inline: run the deferred keyframes' graph update + loop search, timed on frame row ``frame``;
-        deliver their updates (listeners) and return them."""
+    def _run_deferred(self, frame: int | None, step: bool = False) -> list[KeyframeUpdate]:
+        """Inline: run the deferred keyframes' graph update and loop search, timed on frame row ``frame``
+        (``step``: one of the two halves only, the next one on the next frame); deliver the finished
+        updates (listeners) and return them."""
         out: list[KeyframeUpdate] = []
         fb = self.map_feedback
         while self._deferred:
-            item, cand, near = self._deferred.popleft()
+            entry = self._deferred[0]
+            item, cand, near = entry[:3]
             try:
-                upd = self.backend.update(item, cand)
+                if len(entry) == 3:
+                    entry.append(self.backend.add(item))
+                    self._book(frame, {"graph": entry[3][1]})
+                    if step:
+                        break
+                upd = self.backend.search(item, cand, entry[3])
             except Exception as exc:  # noqa: BLE001
+                self._deferred.popleft()
                 self._error("backend", f"candidate {cand.index}", exc)
                 continue
-            start = time.perf_counter()
+            self._deferred.popleft()
+            self._book(frame, {"loop": upd.loop_ms})
             if fb is not None:
+                start = time.perf_counter()
                 fb.keep(upd.key, fb.estimate(near))
-            estimate_ms = (time.perf_counter() - start) * 1e3
-            self._book(frame, {"graph": upd.graph_ms + estimate_ms, "loop": upd.loop_ms})
+                self._book(frame, {"graph": (time.perf_counter() - start) * 1e3})
             out += self._apply(upd)
             self._feed_map(item.keyframe.key, frame)
+            if step:
+                break
         return out
 
     def _feed_map(self, key: int, frame: int | None) -> None:

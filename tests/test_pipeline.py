@@ -225,11 +225,11 @@ def test_keyframe_worker_auto_is_inline_for_a_replay_and_threaded_when_live() ->
         assert (SlamPipeline(robot, forced).lag, SlamPipeline(robot, forced, live=True).lag) == lags
 
 
-def test_inline_keyframe_work_runs_on_the_frame_after_its_icp():
-    """Inline (a replay as fast as possible), a keyframe's graph update and loop search run on the
-    merged frame after its candidate's, before that frame can close the next candidate: no frame
-    (but the last, flushed by ``finish``) carries both an ICP registration and graph/loop work, each keyframe's work is on the frame right
-    after its candidate's last one, and the update is returned by that frame's ``process``."""
+def test_inline_keyframe_work_runs_on_the_two_frames_after_its_icp():
+    """Inline (a replay as fast as possible), a keyframe's graph update runs on the merged frame after
+    its candidate's and its loop search on the next one, before either frame can close a candidate: no
+    frame (but the last, flushed by ``finish``) carries two of ICP, graph update and loop search, and
+    the update is returned by the ``process`` of the frame that finished it."""
     from mmwave_slam.sim.simulator import simulate
     from mmwave_slam.sim.world import load_world
 
@@ -243,12 +243,11 @@ def test_inline_keyframe_work_runs_on_the_frame_after_its_icp():
             returned_at[upd.key] = len(pipe.frontend.frames) - 1
     pipe.finish()
     frames = pipe.frontend.frames
-    icp, graph, loop = (frames.latency_ms(s) for s in ("icp", "graph", "loop"))
-    assert np.count_nonzero(icp) > 20 and np.count_nonzero(graph) > 20 and np.count_nonzero(loop) > 0
-    both = (icp > 0) & ((graph > 0) | (loop > 0))
-    assert not np.any(both[:-1])                              # the last frame: the end of data flushes both
+    icp, graph, loop = (frames.latency_ms(s) > 0 for s in ("icp", "graph", "loop"))
+    assert icp.sum() > 20 and graph.sum() > 20 and loop.sum() > 20
+    assert not np.any(((icp & graph) | (icp & loop) | (graph & loop))[:-1])
     assert len(returned_at) == len(pipe.updates) - 1 > 20     # all but the last (run by finish)
     for upd in pipe.updates:
         if upd.key in returned_at:
             own = frames.last_of(pipe._candidate_of(upd.key))
-            assert returned_at[upd.key] == own + 1 and graph[own + 1] > 0
+            assert returned_at[upd.key] == own + 2 and graph[own + 1] and loop[own + 2]

@@ -195,10 +195,10 @@ def test_outputs_pair_exactly_the_keys_of_the_final_estimate(bag, tmp_path, monk
     from mmwave_slam.backend.graph_backend import GraphBackend
     from mmwave_slam.backend.pipeline import SlamPipeline
 
-    real_update, real_finish = GraphBackend.update, SlamPipeline.finish
+    real_search, real_finish = GraphBackend.search, SlamPipeline.finish
 
-    def lose_key_10(self, item, cand):
-        upd = real_update(self, item, cand)
+    def lose_key_10(self, item, cand, added):      # the second half of GraphBackend.update
+        upd = real_search(self, item, cand, added)
         if upd.key == 10:
             raise RuntimeError("update lost after the graph took keyframe 10")
         return upd
@@ -208,7 +208,7 @@ def test_outputs_pair_exactly_the_keys_of_the_final_estimate(bag, tmp_path, monk
         del poses[5]
         return poses
 
-    monkeypatch.setattr(GraphBackend, "update", lose_key_10)
+    monkeypatch.setattr(GraphBackend, "search", lose_key_10)
     monkeypatch.setattr(SlamPipeline, "finish", drop_key_5)
     m = run_log(bag, tmp_path, progress=False, max_duration=15.0)
     t_kf, kf = read_tum(tmp_path / "trajectory.tum")
