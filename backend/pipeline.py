@@ -11,10 +11,11 @@ the event stream - when the L-th keyframe after it is added, or at ``finish``/``
 - so the results do not depend on the thread timing (the worker alone touches the graph while it
 runs, in keyframe order; the frontend never reads the graph). A keyframe's update is then delivered
 (returned by ``process``, given to listeners) at that join instead of on its own frame. Inline (lag 0,
-a replay as fast as possible) the keyframe's graph update + loop search run on the next merged frame,
-before that frame can close a candidate (``FrontendChain.on_frame``): the same order of work as running
-them at once, so the same bytes, but a candidate's ICP and the previous keyframe's graph work no longer
-add up in one frame's latency (docs/performance.md "Inline keyframe work on the next frame"). Listeners
+a replay as fast as possible) the keyframe's iSAM2 update runs on the next merged frame and its loop
+search on the one after, each before that frame can close a candidate (``FrontendChain.on_frame``): the
+same order of work as running them at once, so the same bytes, but a candidate's ICP, the graph update
+and the loop search no longer add up in one frame's latency (docs/performance.md "Inline keyframe work on
+the next frames"). Listeners
 (``on_keyframe``, ``on_poses_changed``) let the map follow the graph without this stage importing
 ``mapping``. With ``frontend.icp.replace_map`` the ICP's local map is re-placed at the backend's
 keyframe poses (``backend/map_feedback.py``). Poses are (x m, y m, yaw rad) in ``map``
@@ -61,9 +62,8 @@ class PipelineConfig(Strict):
                               "run on the worker thread when a new one is added (0: on the frame path)")
     keyframe_worker: Literal["auto", "thread", "inline"] = Field(
         "auto", description="where a keyframe's graph update + loop search run: thread = the worker "
-        "(keyframe_lag > 0), inline = on the frame path (the merged frame after the candidate's), auto = thread for a "
-        "live (real-time) pipeline, "
-        "inline for a replay as fast as possible (two busy threads under one GIL cost more CPU)")
+        "(keyframe_lag > 0), inline = on the frame path (the two merged frames after the candidate's), auto = thread "
+        "for a live (real-time) pipeline, inline for a replay as fast as possible (two busy threads under one GIL cost more CPU)")
     # 64 decoded scans: a loop submap needs 2 x submap_keyframes + 1 = 13; measured: no CPU change (docs/performance.md)
     scan_cache: int = Field(64, ge=1, description="candidate scans kept decoded in RAM; the others are on disk")
     # 64 > keyframe_lag + the candidates between two keyframes; measured: docs/performance.md "Bounding the pipeline's records"
@@ -253,10 +253,9 @@ class SlamPipeline:
     # --- internals ---------------------------------------------------------------------------
 
     def _candidates(self, cands: list[Candidate], defer: bool = True) -> list[KeyframeUpdate]:
-        """Select keyframes among ``cands``. Inline (lag 0) a keyframe's graph update + loop search run on
-        the next merged frame, before it can close a candidate (:meth:`_run_deferred`), so a candidate's
-        ICP and the previous keyframe's graph work do not add up in one frame; ``defer`` False (a replay of
-        candidates: no frames) runs them at once."""
+        """Select keyframes among ``cands``. Inline (lag 0) a keyframe's graph update and loop search run
+        on the next two merged frames (:meth:`_run_deferred`), so a candidate's ICP and the keyframe's graph
+        work do not add up in one frame; ``defer`` False (a replay of candidates: no frames) runs them at once."""
         out: list[KeyframeUpdate] = []
         for cand in cands:
             if cand.scan is not None and cand.index not in self.store:

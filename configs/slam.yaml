@@ -417,8 +417,8 @@ pipeline:
   redraw_every: 10               # keyframes between two map re-draws without a loop (engineering choice)
   batch_at_end: true             # batch LM over the final graph (DESIGN.md: iSAM2 online, batch LM offline)
   seed: 0                        # numpy Generator seed of the run (Doppler RANSAC, upsampler noise)
-  # Where they run: thread (the worker, when keyframe_lag > 0), inline (the frame path: the merged frame
-  # after the candidate's, so its ICP and the keyframe's graph work are not timed on one frame) or auto = the
+  # Where they run: thread (the worker, when keyframe_lag > 0), inline (the frame path: the two merged frames
+  # after the candidate's, so its ICP, graph update and loop search are not timed on one frame) or auto = the
   # worker for a live pipeline (`live`, `run --pace`), whose frame path idles between radar frames, and
   # inline for a replay as fast as possible: there two busy threads share one GIL and the worker costs
   # ~15 % more CPU for the same bytes (docs/performance.md "Inline keyframes when replaying").
