@@ -223,3 +223,31 @@ def test_keyframe_worker_auto_is_inline_for_a_replay_and_threaded_when_live() ->
     for worker, lags in (("thread", (3, 3)), ("inline", (0, 0))):
         forced = dataclasses.replace(cfg, pipeline=cfg.pipeline.model_copy(update={"keyframe_worker": worker}))
         assert (SlamPipeline(robot, forced).lag, SlamPipeline(robot, forced, live=True).lag) == lags
+
+
+def test_inline_keyframe_work_runs_on_the_two_frames_after_its_icp():
+    """Inline (a replay as fast as possible), a keyframe's graph update runs on the merged frame after
+    its candidate's and its loop search on the next one, before either frame can close a candidate: no
+    frame (but the last, flushed by ``finish``) carries two of ICP, graph update and loop search, and
+    the update is returned by the ``process`` of the frame that finished it."""
+    from mmwave_slam.sim.simulator import simulate
+    from mmwave_slam.sim.world import load_world
+
+    robot, world = load_robot("thesis_3radar"), load_world("thesis_corridor")
+    sim = simulate(world, robot, 20.0, seed=1)
+    pipe = SlamPipeline(robot, load_slam_config(), np.random.default_rng(0))
+    assert pipe.lag == 0
+    returned_at: dict[int, int] = {}
+    for event in sim.events:
+        for upd in pipe.process(event):
+            returned_at[upd.key] = len(pipe.frontend.frames) - 1
+    pipe.finish()
+    frames = pipe.frontend.frames
+    icp, graph, loop = (frames.latency_ms(s) > 0 for s in ("icp", "graph", "loop"))
+    assert icp.sum() > 20 and graph.sum() > 20 and loop.sum() > 20
+    assert not np.any(((icp & graph) | (icp & loop) | (graph & loop))[:-1])
+    assert len(returned_at) == len(pipe.updates) - 1 > 20     # all but the last (run by finish)
+    for upd in pipe.updates:
+        if upd.key in returned_at:
+            own = frames.last_of(pipe._candidate_of(upd.key))
+            assert returned_at[upd.key] == own + 2 and graph[own + 1] and loop[own + 2]
