@@ -283,6 +283,11 @@ class PoseGraph:
             raise ValueError(f"factor {factor_id} is not in the graph")
         return 2.0 * float(rec.gaussian.error(values))
 
+    @property
+    def factor_count(self) -> int:
+        """Factors queued or held (queued removals still counted until the next update); O(1)."""
+        return len(self._log.live)
+
     def factors(self, kind: str | None = None) -> list[FactorRecord]:
         """Active factors (optionally of one kind) in insertion order."""
         return [r for r in self._log.live.values() if r.active and (kind is None or r.kind == kind)]

@@ -152,11 +152,13 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
     # flat typed arrays (8 bytes an entry), so the measuring tool is not what grows
     upd_index = array("q")         # len(graph.update_seconds) after each keyframe's work (exact at any lag)
     nodes = array("q")             # graph nodes after each keyframe (= keyframes without the reduced graph)
-    pipe.on_keyframe.append(lambda u: (upd_index.append(u.graph_updates), nodes.append(u.graph_nodes)))
+    factors = array("q")           # graph factors after each keyframe's work
+    pipe.on_keyframe.append(lambda u: (upd_index.append(u.graph_updates), nodes.append(u.graph_nodes),
+                                       factors.append(graph.factor_count)))
     dur = facts["duration_s"]
     edges = {"quarter": np.linspace(0.0, dur, quarters + 1)[1:],
              "window": np.append(np.arange(window_s, dur - 1e-9, window_s), dur)}
-    marks = {k: [] for k in edges}           # (rss, peak) at each edge crossing
+    marks = {k: [] for k in edges}           # (rss, peak, reduced-graph outcomes so far) at each edge crossing
     rss_start = _rss_mib()
     gt = SpillRows(4, prefix="mmwave-gt-")   # ground truth t, x, y, yaw per pose event (on disk: not our RSS)
     probes: list[dict] = []
@@ -169,7 +171,7 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
             probes.append(_probe(todo.pop(0), pipe, smap))
         for k, e in edges.items():
             while len(marks[k]) < len(e) and ev.t >= e[len(marks[k])]:
-                marks[k].append((_rss_mib(), _peak_mib()))
+                marks[k].append((_rss_mib(), _peak_mib(), _outcomes(pipe)))
         if isinstance(ev, GroundTruthPose):
             gt.append((ev.t, ev.x, ev.y, ev.yaw))
         pipe.process(ev)
@@ -179,7 +181,7 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     for k, e in edges.items():
         while len(marks[k]) < len(e):
-            marks[k].append((_rss_mib(), _peak_mib()))
+            marks[k].append((_rss_mib(), _peak_mib(), _outcomes(pipe)))
     upd_ms = np.asarray(graph.update_seconds) * 1e3
     kf_t = np.array([u.t for u in pipe.updates])
     # Every update() call belongs to the keyframe whose add made it (loop-factor updates included).
@@ -196,8 +198,13 @@ def run_long(run: SimulatedRun | Log, config: SlamConfig | None = None, window_s
         hi[-1] = np.inf                                  # the last row takes the end-of-data keyframes
         rows[k] = [_row(a, b, upd_t, upd_ms, kf_t, graph_ms, loop_ms, loop_t, err_t, err_final, err_online, m)
                    for a, b, m in zip(lo, hi, marks[k])]
-        for r, b in zip(rows[k], hi):    # graph nodes and factors when the window ends
-            r["nodes"] = int(nodes[int(np.searchsorted(kf_t, b)) - 1]) if len(nodes) and kf_t[0] < b else 0
+        before: dict = {}
+        for r, b, m in zip(rows[k], hi, marks[k]):    # graph nodes and factors when the window ends
+            last = int(np.searchsorted(kf_t, b)) - 1 if len(nodes) and kf_t[0] < b else -1
+            r["nodes"] = int(nodes[last]) if last >= 0 else 0
+            r["factors"] = int(factors[last]) if last >= 0 else 0
+            r["reduced_graph"] = {n: c - before.get(n, 0) for n, c in m[2].items() if c != before.get(n, 0)}
+            before = m[2]
         rows[k][-1]["t1_s"] = float(e[-1])
     return {**facts, "streamed": not isinstance(run, SimulatedRun), "events": n_events,
             "pipeline_wall_s": wall, "pipeline_cpu_s": cpu, "real_time_factor": dur / wall,
@@ -221,6 +228,12 @@ def _probe(t: float, pipe, smap: SlamMap) -> dict:
     mib = {k: v / MIB for k, v in probe(pipe, smap).items()}
     return {"t_s": t, "rss_mib": _rss_mib(), "malloc_mib": {k: v / MIB for k, v in malloc_bytes().items()}, "keyframes": len(pipe.updates), "candidates": len(pipe.frontend.candidates),
             "nodes": len(pipe.backend.graph.keys), "probe_cpu_s": time.process_time() - cpu, "mib": mib}
+
+
+def _outcomes(pipe) -> dict:
+    """The reduced graph's outcome counters so far (empty while the full graph runs)."""
+    reduced = pipe.backend.reduced
+    return dict(reduced.outcomes) if reduced is not None else {}
 
 
 def _ate_errors(pipe, final: dict, g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -276,12 +289,12 @@ def _composition(run: SimulatedRun | Log, pipe, smap: SlamMap, n_events: int) ->
 
 def table(report: dict, part: str = "quarters") -> list[str]:
     """Text table of one breakdown (``quarters`` or ``windows``) of a report."""
-    head = (f"{'data s':>11} {'kf':>5} {'nodes':>5} {'loops':>5} {'upd':>5} {'iSAM2 p50/p99/max ms':>22} "
+    head = (f"{'data s':>11} {'kf':>5} {'nodes':>5} {'facts':>5} {'loops':>5} {'upd':>5} {'iSAM2 p50/p99/max ms':>22} "
             f"{'loop p99':>8} {'ATE fin/onl m':>14} {'RSS MiB':>8} {'peak':>6}")
     lines = [head]
     for r in report[part]:
         s = r["isam_update_ms"]
-        lines.append(f"{r['t0_s']:5.0f}-{r['t1_s']:<5.0f} {r['keyframes']:5d} {r.get('nodes', 0):5d} {r['loops_accepted']:5d} "
+        lines.append(f"{r['t0_s']:5.0f}-{r['t1_s']:<5.0f} {r['keyframes']:5d} {r.get('nodes', 0):5d} {r.get('factors', 0):5d} {r['loops_accepted']:5d} "
                      f"{s['n']:5d} {s['p50_ms']:7.2f}/{s['p99_ms']:6.1f}/{s['max_ms']:6.1f}  "
                      f"{r['loop_ms_per_keyframe']['p99_ms']:8.1f} "
                      f"{r['ate_rmse_final_m']:6.3f}/{r['ate_rmse_online_m']:6.3f} "
@@ -355,6 +368,10 @@ def main(argv: list[str] | None = None) -> int:
     for part in ("quarters", "windows"):
         print(f"-- per {part[:-1]} --")
         print("\n".join(table(report, part)))
+    for r in report["windows"]:
+        if r.get("reduced_graph"):
+            print(f"reduced graph {r['t0_s']:.0f}-{r['t1_s']:.0f} s: " + ", ".join(
+                f"{k} {v}" for k, v in sorted(r["reduced_graph"].items())))
     mem = report["memory_mib"]
     print("memory held at the end (MiB of arrays): " + ", ".join(
         f"{k} {v:.1f}" for k, v in mem.items() if k != "counts") + f"; counts {mem['counts']}")
