@@ -192,6 +192,13 @@ class ReducedGraphConfig(Strict):
     fuse_chi2: float = Field(16.27, gt=0, description="chi2 (3 dof) between a new edge and the one it is fused with")
     refuse_implausible: bool = Field(
         False, description="a too-large correction the graph's uncertainty cannot explain chains instead of making a node")
+    second_opinions: int = Field(3, ge=0, description="other near nodes a too-large correction is asked of "
+                                 "before the keyframe becomes a node (0 = none: the rule before)")
+    agree_distance: float = Field(0.05, gt=0, description="m two registrations' placements of a keyframe may differ "
+                                  "and agree")
+    agree_angle: float = Field(0.03, gt=0, description="rad; and their yaw")
+    max_node_pairs: int = Field(2, ge=0, description="node pairs with an odometry factor a node may have; a new "
+                                "pair of two nodes both at it gets none, the keyframe attaches all the same (0 = no limit)")
     chain_distance: float = Field(1.0, ge=0, description="m of travel a keyframe refused by every near node may "
                                   "stay on the odometry chain from the last node instead of becoming one (0 = never)")
     chain_angle: float = Field(0.5, gt=0, description="rad the chain may turn")

@@ -16,7 +16,12 @@ keyframe spacing: driving on adds nodes, standing still does not) is the candida
 when its local cloud (k at ``predicted`` and its ``submap_keyframes`` predecessors at their estimates) registers on
 b's submap (:meth:`LoopCloser.register_to`: fitness, RMSE, uniqueness), the registration moves it
 less than ``max_correction`` / ``max_correction_angle`` from the prediction, and (b != a) the factor
-a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). A larger correction is a loop
+a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). A larger correction is first asked
+of up to ``second_opinions`` other near nodes (other passes): one that registers k within
+``max_correction`` of the prediction takes k (b's registration was an alias: ``second_opinion``); one
+that puts k where b's did (``agree_distance`` / ``agree_angle``) shows the prediction is what is off (k's
+offset), and k is *re-anchored* at b by b's registration, with no factor (``reanchored``; only within
+``merge_distance`` / ``merge_angle`` of the prediction). Otherwise the larger correction is a loop
 still to close only where the graph is unsure enough of a and b to be that far off (their iSAM2
 marginals); elsewhere the registration or k's offset is what is off (``refused_implausible``: on the
 30-minute repeated route mostly ~1 m corridor aliases). A refused k with a node near (mapped ground;
@@ -74,9 +79,11 @@ class ReducedGraph:
         self._offset_cov = np.zeros((3, 3))  # covariance of the newest keyframe's offset
         self._chain_start = (0.0, 0.0)       # (travelled m, offset yaw rad) of the last verified placement
         self._pairs = PairFactors()          # (i<j) -> factor id, z, cov of the pair's odometry factor
+        self._degree: Counter = Counter()    # node id -> node pairs with an odometry factor
         self._window: deque[Keyframe] = deque(maxlen=self.loops.config.submap_keyframes + 1)
         self._query = np.zeros((0, 2))
         self.keyframe_xy: Callable[[int], np.ndarray] | None = None
+        self._reanchored = (False, False)    # (the previous keyframe, this one) re-anchored
         self.outcomes: Counter = Counter()   # per keyframe: node / attached / refused_<why>; edges: fused / edges
 
     @classmethod
@@ -107,6 +114,7 @@ class ReducedGraph:
         if kf.key != len(self._places):
             raise ValueError(f"keyframe {kf.key} out of order: expected key {len(self._places)}")
         self._window.append(kf)
+        self._reanchored = (self._reanchored[1], False)
         if kf.key == 0:
             self._query = self._local_cloud(kf.odom)
             return self._chain_node(item)
@@ -218,27 +226,92 @@ class ReducedGraph:
         if not near.any():
             self.outcomes["no_node_near"] += 1
             return None, False
-        b = int(np.argmin(np.where(near, dist, np.inf)))
+        order = [int(i) for i in np.flatnonzero(near)[np.argsort(dist[near], kind="stable")]]   # nearest first
+        b = order[0]
         guess = relative_pose(poses[b], predicted)
         reason, r, cov_r, _, _ = self.loops.register_to(b, self._query, guess)
         if reason != "accepted":
             self.outcomes[f"refused_{reason}"] += 1
             return None, True
-        corr = r - guess
-        corr[2] = wrap_angle(corr[2])
-        if np.hypot(corr[0], corr[1]) > cfg.max_correction or abs(corr[2]) > cfg.max_correction_angle:
-            if not cfg.refuse_implausible or self._graph_may_be_off(a, b, poses[b], corr):
+        if self._too_large(r, guess):
+            second = self._second_opinion(a, delta, cov, predicted, poses, order, (b, r, cov_r))
+            if second is not None:
+                return second, True
+            if not cfg.refuse_implausible or self._graph_may_be_off(a, b, poses[b], self._correction(r, guess)):
                 self.outcomes["refused_correction"] += 1
                 return None, False
             self.outcomes["refused_implausible"] += 1
             return None, True
-        if b != a:
-            z, cz = compose_with_covariance(delta, cov, *invert(r, cov_r))
-            z[2] = wrap_angle(z[2])
-            if not self._edge(a, b, z, cz):
-                self.outcomes["refused_inconsistent"] += 1
-                return None, True
+        if not self._edge_agrees(a, b, delta, cov, r, cov_r):
+            self.outcomes["refused_inconsistent"] += 1
+            return None, True
         return (b, r, cov_r), True
+
+    @staticmethod
+    def _correction(r, guess) -> np.ndarray:
+        corr = np.asarray(r, dtype=np.float64) - guess
+        corr[2] = wrap_angle(corr[2])
+        return corr
+
+    def _too_large(self, r, guess) -> bool:
+        """Whether registration ``r`` moves the keyframe more than ``max_correction`` /
+        ``max_correction_angle`` from ``guess`` (both in the node's frame)."""
+        corr = self._correction(r, guess)
+        return bool(np.hypot(corr[0], corr[1]) > self.config.max_correction
+                    or abs(corr[2]) > self.config.max_correction_angle)
+
+    def _edge_agrees(self, a: int, b: int, delta, cov, r, cov_r) -> bool:
+        """For b != a: the factor a -> b = D (+) r^-1 added or fused (:meth:`_edge`); True for b == a."""
+        if b == a:
+            return True
+        z, cz = compose_with_covariance(delta, cov, *invert(r, cov_r))
+        z[2] = wrap_angle(z[2])
+        return self._edge(a, b, z, cz)
+
+    def _second_opinion(self, a: int, delta, cov, predicted, poses, order: list[int],
+                        first: tuple[int, np.ndarray, np.ndarray]) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """A too-large correction on node b, asked of up to ``second_opinions`` other near nodes
+        (nearest first, none within ``submap_keyframes`` node ids of b or of one asked: another
+        pass's submap). One registering k within ``max_correction`` of the prediction takes it as any
+        attachment (``second_opinion``; b's registration was an alias). Otherwise, when one registers
+        k within ``agree_distance`` / ``agree_angle`` of where b's put it (``first``: b, its registration and covariance), the
+        prediction is what is off (k's offset): k is *re-anchored* at b with b's registration and no
+        factor (``reanchored``; the graph is not told the off offset), if that moves k at most
+        ``merge_distance`` / ``merge_angle`` (it stays in the place whose nodes were asked) and k-1 was
+        not re-anchored (aliases that agree, ~1 m or ~0.2 m along a corridor, would otherwise walk
+        k down it keyframe by keyframe). None: neither (the caller decides as before)."""
+        cfg = self.config
+        if cfg.second_opinions == 0:
+            return None
+        b = first[0]
+        at_b = compose(poses[b], first[1])
+        span = self.loops.config.submap_keyframes
+        asked, agreed = [b], False
+        for c in order:
+            if len(asked) > cfg.second_opinions:
+                break
+            if any(abs(c - o) <= span for o in asked):
+                continue
+            asked.append(c)
+            guess = relative_pose(poses[c], predicted)
+            reason, r, cov_r, _, _ = self.loops.register_to(c, self._query, guess)
+            if reason != "accepted":
+                continue
+            if not self._too_large(r, guess):
+                if self._edge_agrees(a, c, delta, cov, r, cov_r):
+                    self.outcomes["second_opinion"] += 1
+                    return c, r, cov_r
+                continue
+            at_c = compose(poses[c], r)
+            agreed |= bool(np.hypot(*(at_c[:2] - at_b[:2])) <= cfg.agree_distance
+                           and abs(wrap_angle(at_c[2] - at_b[2])) <= cfg.agree_angle)
+        moved = at_b - predicted
+        if (not agreed or self._reanchored[0] or np.hypot(moved[0], moved[1]) > cfg.merge_distance
+                or abs(wrap_angle(moved[2])) > cfg.merge_angle):
+            return None
+        self.outcomes["reanchored"] += 1
+        self._reanchored = (self._reanchored[0], True)
+        return first
 
     def _graph_may_be_off(self, a: int, b: int, pose_b, corr) -> bool:
         """Whether the graph may be off by the correction ``corr`` (x, y, yaw in b's frame) between
@@ -258,6 +331,10 @@ class ReducedGraph:
         if a > b:
             z, cov = invert(z, cov)
         old = self._pairs.get(i, j)
+        cap = self.config.max_node_pairs
+        if old is None and cap and min(self._degree[i], self._degree[j]) >= cap:
+            self.outcomes["unpaired"] += 1   # both well tied already: attach without a new factor
+            return True
         if old is not None:
             z, cov, chi2 = fuse(old[1], old[2], z, cov)
             if chi2 > self.config.fuse_chi2:
@@ -270,6 +347,8 @@ class ReducedGraph:
             self.graph.discard_pending()
             return False
         self._pairs.put(i, j, fid, z, cov)
+        if old is None:
+            self._degree.update((i, j))
         self.outcomes["fused" if old is not None else "edges"] += 1
         return True
 
@@ -287,6 +366,7 @@ class ReducedGraph:
             fid = graph.add_between(a, node.key, delta, cov, "odometry")
             graph.update()
             self._pairs.put(a, node.key, fid, delta, cov)
+            self._degree.update((a, node.key))
         except (GraphUpdateError, ValueError):   # refused or rolled back: enter on the weak bridge factor
             graph.discard_pending()
             graph.add_pose(node.key, guess)

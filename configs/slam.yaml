@@ -255,6 +255,21 @@ backend:
     # m / turned chain_angle rad since the last node or verified attachment; then (or in unmapped ground)
     # it becomes a node as before. 30-minute run: 1071 nodes instead of 1226, ATE 0.042 m instead of 0.050
     # (docs/performance.md "Reduced graph: odometry chain, allocator"); 0 = every refused keyframe a node.
+    # A too-large correction is asked of up to second_opinions other near nodes (other passes, nearest
+    # first): one registering the keyframe within max_correction of the prediction takes it (the first was
+    # an alias); one putting it within agree_distance / agree_angle of where the first did shows the
+    # prediction (the keyframe's offset) is off: it is re-anchored there without a factor (at most
+    # merge_distance / merge_angle from the prediction, never twice in a row). Only then does the rule
+    # above decide. 0 = never asked (the rule before). 60-minute repeated route: ~+2 nodes per 5 minutes
+    # after the budget instead of ~+10 (docs/performance.md "Reduced graph: bounded on a repeated route").
+    second_opinions: 3
+    agree_distance: 0.05       # m, ~1 sigma of a registration
+    agree_angle: 0.03          # rad
+    # A new node pair gets an odometry factor only while one of its two nodes has fewer than
+    # max_node_pairs pairs; otherwise the keyframe attaches without one (both are tied already), so the
+    # pairs stay within max_node_pairs x nodes (the repeated route's two or more passes otherwise keep
+    # meeting in new pairs: +~150 factors per 5 minutes). 0 = no limit.
+    max_node_pairs: 2
     chain_distance: 1.0
     chain_angle: 0.5
   memory:

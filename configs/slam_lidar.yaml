@@ -173,6 +173,10 @@ backend:
     max_correction_angle: 0.05
     fuse_chi2: 16.27           # chi2(3 dof) 99.9 %, as loop_closure.residual_chi2
     refuse_implausible: false  # as configs/slam.yaml (off: measured there)
+    second_opinions: 3         # as slam.yaml (other near nodes asked about a too-large correction)
+    agree_distance: 0.05
+    agree_angle: 0.03
+    max_node_pairs: 2          # as slam.yaml (node pairs with an odometry factor per node)
     chain_distance: 1.0        # as slam.yaml (the odometry chain of a refused keyframe in mapped ground)
     chain_angle: 0.5
   memory:
