@@ -46,6 +46,8 @@ def test_rows_partition_the_run(report, part, rows):
         assert 0 < s["p50_ms"] <= s["p99_ms"] <= s["max_ms"]
         assert np.isfinite(x["ate_rmse_final_m"]) and x["ate_rmse_final_m"] < 0.5
         assert x["rss_mib"] > 50 and x["peak_rss_mib"] > 50
+        assert x["nodes"] > 0 and x["factors"] > x["nodes"] // 2 and x["reduced_graph"] == {}   # full graph: no outcomes
+    assert r[-1]["nodes"] == report["nodes"] and r[-1]["factors"] == report["factors"]   # counts when the run ends
     peaks = [x["peak_rss_mib"] for x in r]
     assert peaks == sorted(peaks)                      # a peak never goes down
     assert report["peak_rss_mib"] >= peaks[-1]
@@ -64,7 +66,7 @@ def test_memory_composition(report):
 
 def test_table_has_a_line_per_row(report):
     lines = long_run.table(report, "quarters")
-    assert len(lines) == 5 and "iSAM2" in lines[0]
+    assert len(lines) == 5 and "iSAM2" in lines[0] and "facts" in lines[0]
 
 
 def test_array_bytes_counts_shared_arrays_once():
