@@ -197,8 +197,6 @@ class ReducedGraphConfig(Strict):
     agree_distance: float = Field(0.05, gt=0, description="m two registrations' placements of a keyframe may differ "
                                   "and agree")
     agree_angle: float = Field(0.03, gt=0, description="rad; and their yaw")
-    max_node_pairs: int = Field(2, ge=0, description="node pairs with an odometry factor a node may have; a new "
-                                "pair of two nodes both at it gets none, the keyframe attaches all the same (0 = no limit)")
     chain_distance: float = Field(1.0, ge=0, description="m of travel a keyframe refused by every near node may "
                                   "stay on the odometry chain from the last node instead of becoming one (0 = never)")
     chain_angle: float = Field(0.5, gt=0, description="rad the chain may turn")

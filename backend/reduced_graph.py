@@ -79,7 +79,6 @@ class ReducedGraph:
         self._offset_cov = np.zeros((3, 3))  # covariance of the newest keyframe's offset
         self._chain_start = (0.0, 0.0)       # (travelled m, offset yaw rad) of the last verified placement
         self._pairs = PairFactors()          # (i<j) -> factor id, z, cov of the pair's odometry factor
-        self._degree: Counter = Counter()    # node id -> node pairs with an odometry factor
         self._window: deque[Keyframe] = deque(maxlen=self.loops.config.submap_keyframes + 1)
         self._query = np.zeros((0, 2))
         self.keyframe_xy: Callable[[int], np.ndarray] | None = None
@@ -331,10 +330,6 @@ class ReducedGraph:
         if a > b:
             z, cov = invert(z, cov)
         old = self._pairs.get(i, j)
-        cap = self.config.max_node_pairs
-        if old is None and cap and min(self._degree[i], self._degree[j]) >= cap:
-            self.outcomes["unpaired"] += 1   # both well tied already: attach without a new factor
-            return True
         if old is not None:
             z, cov, chi2 = fuse(old[1], old[2], z, cov)
             if chi2 > self.config.fuse_chi2:
@@ -347,8 +342,6 @@ class ReducedGraph:
             self.graph.discard_pending()
             return False
         self._pairs.put(i, j, fid, z, cov)
-        if old is None:
-            self._degree.update((i, j))
         self.outcomes["fused" if old is not None else "edges"] += 1
         return True
 
@@ -366,7 +359,6 @@ class ReducedGraph:
             fid = graph.add_between(a, node.key, delta, cov, "odometry")
             graph.update()
             self._pairs.put(a, node.key, fid, delta, cov)
-            self._degree.update((a, node.key))
         except (GraphUpdateError, ValueError):   # refused or rolled back: enter on the weak bridge factor
             graph.discard_pending()
             graph.add_pose(node.key, guess)

@@ -260,16 +260,13 @@ backend:
     # an alias); one putting it within agree_distance / agree_angle of where the first did shows the
     # prediction (the keyframe's offset) is off: it is re-anchored there without a factor (at most
     # merge_distance / merge_angle from the prediction, never twice in a row). Only then does the rule
-    # above decide. 0 = never asked (the rule before). 60-minute repeated route: ~+2 nodes per 5 minutes
-    # after the budget instead of ~+10 (docs/performance.md "Reduced graph: bounded on a repeated route").
+    # above decide. 0 = never asked (the rule before). 60-minute repeated route: 19 nodes after the budget
+    # instead of 129 (~+2 per 5 minutes instead of ~+11), whole-run ATE 0.0488 m instead of 0.0470 (30 minutes:
+    # 0.0511 / 0.0509 / 0.0581 m against 0.0534 / 0.0498 / 0.0504 over budgets 1000 / 990 / 1010, inside the
+    # ~14 mm spread of any change in the decisions); docs/performance.md "Reduced graph: bounded on a repeated route".
     second_opinions: 3
     agree_distance: 0.05       # m, ~1 sigma of a registration
     agree_angle: 0.03          # rad
-    # A new node pair gets an odometry factor only while one of its two nodes has fewer than
-    # max_node_pairs pairs; otherwise the keyframe attaches without one (both are tied already), so the
-    # pairs stay within max_node_pairs x nodes (the repeated route's two or more passes otherwise keep
-    # meeting in new pairs: +~150 factors per 5 minutes). 0 = no limit.
-    max_node_pairs: 2
     chain_distance: 1.0
     chain_angle: 0.5
   memory:

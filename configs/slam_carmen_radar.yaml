@@ -241,7 +241,6 @@ backend:
     second_opinions: 3         # as slam.yaml (other near nodes asked about a too-large correction)
     agree_distance: 0.05
     agree_angle: 0.03
-    max_node_pairs: 2          # as slam.yaml (node pairs with an odometry factor per node)
     chain_distance: 1.0        # as slam.yaml (the odometry chain of a refused keyframe in mapped ground)
     chain_angle: 0.5
   memory:

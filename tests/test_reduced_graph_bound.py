@@ -88,27 +88,6 @@ def test_aliases_on_a_repeated_route_add_no_node(aliased):
     assert off.nodes - BUDGET >= 0.6 * len(alias), off.outcomes
 
 
-def test_factor_count_levels_off_on_a_repeated_route():
-    """Laps 3-8 drive where laps 1-2 did: an attachment fuses into its node pair's factor, and a new
-    pair gets one only while one of its nodes has fewer than ``max_node_pairs`` (2), so the pairs stay
-    within 2 per node and the laps add ever fewer factors (measured +18 / +14 / +10 / +7 over laps 5-8);
-    without the limit the two passes' nodes keep meeting in new pairs (+22 / +18 / +16 / +17), at
-    the same accuracy."""
-    items, truth = _laps(8, seed=9)
-    out = {}
-    for name, cap in (("on", None), ("off", 0)):
-        backend = _backend() if cap is None else _backend(max_node_pairs=cap)
-        factors = [f for _, f in _drive(backend, items, set())]
-        out[name] = (np.diff(factors), _rms_after_budget(backend, truth), backend)
-    growth, rms, backend = out["on"]
-    red = backend.reduced
-    assert red.config.max_node_pairs == 2                              # the default (configs/slam.yaml)
-    assert len(red._pairs) <= red.config.max_node_pairs * red.nodes and red.outcomes["unpaired"] > 0
-    assert growth[-1] <= 10 and growth[-1] < out["off"][0][-1] and sum(growth[-4:]) < sum(out["off"][0][-4:]), \
-        (growth, out["off"][0])
-    assert rms < 0.05 and rms < out["off"][1] + 0.005, (rms, out["off"][1])
-
-
 def test_an_odometry_slip_is_re_anchored_not_a_node():
     """A 0.2 m wheel slip in lap 3 puts the predictions off by more than max_correction: the nearest
     node's registration and another pass's agree on where the keyframe is, so it is re-anchored
