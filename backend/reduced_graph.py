@@ -211,7 +211,7 @@ class ReducedGraph:
         """(The node, offset and offset covariance the keyframe attaches to, or None (reason counted);
         whether a refused keyframe may stay on the odometry chain: a node was near the prediction
         (mapped ground) and, for a registration that moves the keyframe more than ``max_correction`` /
-        ``max_correction_angle``, the graph is too sure of a and b to be that far off
+        ``max_correction_angle`` that :meth:`_second_opinion` does not settle, the graph is too sure of a and b to be that far off
         (:meth:`_graph_may_be_off`; ``refused_implausible``: the registration or the keyframe's offset
         is off). A correction the graph's uncertainty allows is a loop still to close
         (``refused_correction``): the keyframe becomes a node the loop closer sees."""
