@@ -255,6 +255,18 @@ backend:
     # m / turned chain_angle rad since the last node or verified attachment; then (or in unmapped ground)
     # it becomes a node as before. 30-minute run: 1071 nodes instead of 1226, ATE 0.042 m instead of 0.050
     # (docs/performance.md "Reduced graph: odometry chain, allocator"); 0 = every refused keyframe a node.
+    # A too-large correction is asked of up to second_opinions other near nodes (other passes, nearest
+    # first): one registering the keyframe within max_correction of the prediction takes it (the first was
+    # an alias); one putting it within agree_distance / agree_angle of where the first did shows the
+    # prediction (the keyframe's offset) is off: it is re-anchored there without a factor (at most
+    # merge_distance / merge_angle from the prediction, never twice in a row). Only then does the rule
+    # above decide. 0 = never asked (the rule before). 60-minute repeated route: 19 nodes after the budget
+    # instead of 129 (~+2 per 5 minutes instead of ~+11), whole-run ATE 0.0488 m instead of 0.0470 (30 minutes:
+    # 0.0511 / 0.0509 / 0.0581 m against 0.0534 / 0.0498 / 0.0504 over budgets 1000 / 990 / 1010, inside the
+    # ~14 mm spread of any change in the decisions); docs/performance.md "Reduced graph: bounded on a repeated route".
+    second_opinions: 3
+    agree_distance: 0.05       # m, ~1 sigma of a registration
+    agree_angle: 0.03          # rad
     chain_distance: 1.0
     chain_angle: 0.5
   memory:
