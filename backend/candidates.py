@@ -312,6 +312,21 @@ class FrameTable:
         col = self.stages.get(stage)
         return self._rows.array()[:, _MS + col] if col is not None else np.zeros(len(self))
 
+    def latency_summary(self, stages: tuple[str, ...]) -> dict[str, dict[str, float]]:
+        """p50 / p95 / p99 / max / mean wall ms per frame of each of ``stages`` and of their sum ("total")."""
+        rows = {s: self.latency_ms(s) for s in stages}
+        if stages and rows[stages[0]].size:
+            rows["total"] = sum(rows[s] for s in stages)
+        out: dict[str, dict[str, float]] = {}
+        for stage, ms in rows.items():
+            if ms.size == 0:
+                out[stage] = {"frames": 0}
+                continue
+            p = np.percentile(ms, [50, 95, 99])
+            out[stage] = {"frames": int(ms.size), "p50_ms": float(p[0]), "p95_ms": float(p[1]),
+                          "p99_ms": float(p[2]), "max_ms": float(ms.max()), "mean_ms": float(ms.mean())}
+        return out
+
     def nbytes(self) -> int:
         """Bytes in RAM (the scratch file's rows are not)."""
         return self._rows.nbytes

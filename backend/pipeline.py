@@ -10,12 +10,9 @@ of each keyframe run in order on one worker thread, and a keyframe is joined at 
 the event stream - when the L-th keyframe after it is added, or at ``finish``/``pose``/``keyframes``
 - so the results do not depend on the thread timing (the worker alone touches the graph while it
 runs, in keyframe order; the frontend never reads the graph). A keyframe's update is then delivered
-(returned by ``process``, given to listeners) at that join instead of on its own frame. Inline (lag 0,
-a replay as fast as possible) the keyframe's iSAM2 update runs on the next merged frame and its loop
-search on the one after, each before that frame can close a candidate (``FrontendChain.on_frame``): the
-same order of work as running them at once, so the same bytes, but a candidate's ICP, the graph update
-and the loop search no longer add up in one frame's latency (docs/performance.md "Inline keyframe work on
-the next frames"). Listeners
+(returned by ``process``, given to listeners) at that join instead of on its own frame. Inline (lag 0)
+the iSAM2 update and the loop search run on the next two merged frames, before either can close a
+candidate (``FrontendChain.on_frame``): the same order of work and bytes, spread over three frames. Listeners
 (``on_keyframe``, ``on_poses_changed``) let the map follow the graph without this stage importing
 ``mapping``. With ``frontend.icp.replace_map`` the ICP's local map is re-placed at the backend's
 keyframe poses (``backend/map_feedback.py``). Poses are (x m, y m, yaw rad) in ``map``
@@ -231,18 +228,7 @@ class SlamPipeline:
 
     def latency(self) -> dict[str, dict[str, float]]:
         """Per-stage wall time per merged frame (ms): p50, p95, p99, max, mean; plus "total"."""
-        rows = {s: self.frontend.frames.latency_ms(s) for s in STAGES}
-        if rows[STAGES[0]].size:
-            rows["total"] = sum(rows[s] for s in STAGES)
-        out = {}
-        for stage, ms in rows.items():
-            if ms.size == 0:
-                out[stage] = {"frames": 0}
-                continue
-            p = np.percentile(ms, [50, 95, 99])
-            out[stage] = {"frames": int(ms.size), "p50_ms": float(p[0]), "p95_ms": float(p[1]),
-                          "p99_ms": float(p[2]), "max_ms": float(ms.max()), "mean_ms": float(ms.mean())}
-        return out
+        return self.frontend.frames.latency_summary(STAGES)
 
     def dropped(self) -> dict[str, int]:
         """Everything not used, by reason (frontend drops and stage errors)."""
@@ -253,9 +239,8 @@ class SlamPipeline:
     # --- internals ---------------------------------------------------------------------------
 
     def _candidates(self, cands: list[Candidate], defer: bool = True) -> list[KeyframeUpdate]:
-        """Select keyframes among ``cands``. Inline (lag 0) a keyframe's graph update and loop search run
-        on the next two merged frames (:meth:`_run_deferred`), so a candidate's ICP and the keyframe's graph
-        work do not add up in one frame; ``defer`` False (a replay of candidates: no frames) runs them at once."""
+        """Select keyframes among ``cands``; inline, their graph work waits for the next frames
+        (:meth:`_run_deferred`) unless ``defer`` is False (a replay of candidates: no frames)."""
         out: list[KeyframeUpdate] = []
         for cand in cands:
             if cand.scan is not None and cand.index not in self.store:
