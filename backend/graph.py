@@ -91,6 +91,7 @@ class PoseGraph:
         params.setRelinearizeThreshold(cfg.relinearize_threshold)
         params.relinearizeSkip = cfg.relinearize_skip
         params.setFactorization(cfg.factorization.upper())
+        params.findUnusedFactorSlots = True     # a removed factor's slot is reused: no slot per fused edge
         self.isam = gtsam.ISAM2(params)
         self._log = FactorLog(chunk)                # factor records (rows spill ``chunk`` at a time)
         self._update_s = SpillRows(1, chunk, prefix="mmwave-updates-")

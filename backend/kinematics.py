@@ -316,7 +316,7 @@ class WheelOdometry:
             return False
         if h.t:
             wl, wr = self._interval_rates(len(h) - 1, (msg.left, msg.right))
-            pose = self._step(h.p[-1], float(msg.t) - h.t[-1], wl, wr)
+            pose = self._step(h.last_pose(), float(msg.t) - h.t[-1], wl, wr)
         else:
             pose = (0.0, 0.0, 0.0)
         h.append(float(msg.t), (float(msg.left), float(msg.right)), pose)

@@ -3,16 +3,18 @@
 :class:`~mmwave_slam.backend.kinematics.WheelOdometry` answers ``pose(t)`` at any past time (the run's
 outputs query every merged frame's time at the end), so it keeps every message: time (s), wheel rates
 (left, right rad/s) and the integrated pose at it (x, y m, yaw rad, ``odom``). The newest ``keep`` to
-``2 keep`` messages stay in Python lists (the frame path's queries are recent: scalar access, no numpy);
+``2 keep`` messages stay in flat ``array('d')`` buffers (the frame path's queries are recent: scalar
+access, no numpy; no Python object per value, so the heap is not left full of holes when they spill);
 the older ones go to a :class:`~mmwave_slam.backend.spill_rows.SpillRows` file in chunks of ``keep``
 rows of six float64 (48 bytes a message, lossless: a value read back is the float written;
 ``SpillRows.spill_chunk``, so the table holds no RAM copy of them), and only each chunk's first time
-stays in RAM. Reading an old message loads its chunk (one chunk cached, as Python floats: the
-end-of-run queries come in time order).
+stays in RAM. Reading an old message loads its chunk (one chunk cached: the end-of-run queries come
+in time order).
 """
 
 from __future__ import annotations
 
+from array import array
 from bisect import bisect_right
 
 import numpy as np
@@ -29,12 +31,12 @@ class WheelHistory:
         if keep < 1:
             raise ValueError(f"keep must be at least 1 message, got {keep}")
         self.keep = keep
-        self.t: list[float] = []                        # recent messages, from index ``base``
-        self.w: list[tuple[float, float]] = []
-        self.p: list[tuple[float, float, float]] = []
+        self.t = array("d")                             # recent messages' times, from index ``base``
+        self._w = array("d")                            # their rates, 2 per message
+        self._p = array("d")                            # their poses, 3 per message
         self.spilled = SpillRows(ROW, keep, prefix="mmwave-wheels-")   # messages 0 .. base - 1
         self._chunk_t0: list[float] = []                # first time of each spilled chunk
-        self._cached: tuple[int, tuple[np.ndarray, list[list[float]]]] | None = None
+        self._cached: tuple[int, tuple[np.ndarray, np.ndarray]] | None = None
 
     def __len__(self) -> int:
         return self.base + len(self.t)
@@ -56,8 +58,8 @@ class WheelHistory:
     def append(self, t: float, w: tuple[float, float], p: tuple[float, float, float]) -> None:
         """Add message (time s, rates rad/s, pose at it); spills the oldest ``keep`` once ``2 keep`` are held."""
         self.t.append(t)
-        self.w.append(w)
-        self.p.append(p)
+        self._w.extend(w)
+        self._p.extend(p)
         if len(self.t) >= 2 * self.keep:
             self._spill()
 
@@ -75,20 +77,27 @@ class WheelHistory:
 
     def rates(self, k: int) -> tuple[float, float]:
         if k >= self.base:
-            return self.w[k - self.base]
+            i = 2 * (k - self.base)
+            return self._w[i], self._w[i + 1]
         r = self._row(k)
         return r[1], r[2]
 
     def pose(self, k: int) -> tuple[float, float, float]:
         if k >= self.base:
-            return self.p[k - self.base]
+            i = 3 * (k - self.base)
+            return self._p[i], self._p[i + 1], self._p[i + 2]
         r = self._row(k)
         return r[3], r[4], r[5]
+
+    def last_pose(self) -> tuple[float, float, float]:
+        """Pose at the newest message (at least one must be held)."""
+        p = self._p
+        return p[-3], p[-2], p[-1]
 
     def times(self, i0: int, i1: int) -> list[float]:
         """Times of messages ``i0 <= k < i1``."""
         if i0 >= self.base:
-            return self.t[i0 - self.base: i1 - self.base]
+            return self.t[i0 - self.base: i1 - self.base].tolist()
         return [self.time(k) for k in range(i0, i1)]
 
     def close(self) -> None:
@@ -100,17 +109,18 @@ class WheelHistory:
 
     def _spill(self) -> None:
         n = self.keep
-        rows = np.column_stack([np.array(self.t[:n]), np.array(self.w[:n]), np.array(self.p[:n])])
+        rows = np.column_stack([np.frombuffer(self.t, count=n), np.frombuffer(self._w, count=2 * n).reshape(n, 2),
+                                np.frombuffer(self._p, count=3 * n).reshape(n, 3)])
         self.spilled.spill_chunk(rows)
         self._chunk_t0.append(self.t[0])
-        del self.t[:n], self.w[:n], self.p[:n]
+        del self.t[:n], self._w[:2 * n], self._p[:3 * n]
 
-    def _chunk(self, c: int) -> tuple[np.ndarray, list[list[float]]]:
-        """Spilled chunk ``c``: its times (array) and rows (lists of Python floats)."""
+    def _chunk(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """Spilled chunk ``c``: its times and rows (arrays)."""
         if self._cached is None or self._cached[0] != c:
             a = self.spilled.chunk_rows(c)
-            self._cached = (c, (a[:, 0].copy(), a.tolist()))
+            self._cached = (c, (a[:, 0].copy(), a))
         return self._cached[1]
 
     def _row(self, k: int) -> list[float]:
-        return self._chunk(k // self.keep)[1][k % self.keep]
+        return self._chunk(k // self.keep)[1][k % self.keep].tolist()

@@ -103,6 +103,22 @@ def test_remove_factor_returns_to_open_solution(square_case):
         graph.remove_factor(loop_id)
 
 
+def test_replaced_factors_reuse_their_isam2_slots(square_case):
+    """A fused edge is replaced per attached keyframe for hours: iSAM2's factor table must not keep a
+    slot per replacement (gtsam's default ``findUnusedFactorSlots=False`` grows it without bound)."""
+    truth, meas = square_case
+    graph, loop_id = build(truth, meas, loop=True)
+    slots = graph.isam.getFactorsUnsafe().size()
+    z, cov = relative_pose(truth[0], truth[-1]), np.diag([0.02, 0.02, 0.01]) ** 2
+    for _ in range(200):
+        graph.remove_factor(loop_id)
+        loop_id = graph.add_between(0, len(truth) - 1, z, cov, "loop")
+        graph.update()
+    assert graph.isam.getFactorsUnsafe().size() <= slots + 1       # one spare: added before the removal
+    assert graph.isam.getFactorsUnsafe().nrFactors() == graph.factor_count == len(truth) + 1
+    assert end_error(graph, truth) < 0.1
+
+
 def test_marginal_covariance_grows_without_loop(square_case):
     truth, meas = square_case
     open_graph, _ = build(truth, meas, loop=False)

@@ -67,3 +67,24 @@ def test_history_chunks_are_spill_rows_chunks():
     with pytest.raises(OSError, match="closed"):
         h.pose(3)
     assert h.pose(20) == rows[20][2]                     # the newest are still in RAM
+
+
+def test_recent_messages_cost_six_doubles_each():
+    """The messages kept in RAM are flat float64 buffers (48 bytes a message, plus the buffers'
+    over-allocation), not Python floats and tuples (~270 bytes a message, freed in scattered blocks
+    at every spill: the heap fragmentation of a long run). Measured with tracemalloc."""
+    import tracemalloc
+
+    n = 20000
+    tracemalloc.start()
+    try:
+        h = WheelHistory(keep=4 * n)                     # nothing spills: all n held in RAM
+        before = tracemalloc.get_traced_memory()[0]
+        for k in range(n):                               # fresh objects, as WheelOdometry.add makes them
+            h.append(0.02 * k, (1.0 + k * 1e-4, 2.0 - k * 1e-4), (k * 1e-3, -k * 1e-3, k * 1e-5))
+        held = tracemalloc.get_traced_memory()[0] - before
+    finally:
+        tracemalloc.stop()
+    k = n - 1
+    assert len(h) == n and h.pose(k) == (k * 1e-3, -k * 1e-3, k * 1e-5) and h.rates(7) == (1.0 + 7e-4, 2.0 - 7e-4)
+    assert held / n < 64, f"{held / n:.0f} bytes per message held"
