@@ -200,6 +200,9 @@ class ReducedGraphConfig(Strict):
     chain_distance: float = Field(1.0, ge=0, description="m of travel a keyframe refused by every near node may "
                                   "stay on the odometry chain from the last node instead of becoming one (0 = never)")
     chain_angle: float = Field(0.5, gt=0, description="rad the chain may turn")
+    full_place_nodes: int = Field(2, ge=0, description="nodes within full_place_distance / merge_angle of a keyframe "
+                                  "that would become a node which keep it on the odometry chain instead (0 = off)")
+    full_place_distance: float = Field(0.1, gt=0, description="m; the radius of that count")
 
 
 class MemoryConfig(Strict):

@@ -3,33 +3,24 @@ SLAM using a reduced pose graph"): the graph grows with the explored area, not w
 
 Every keyframe either becomes a graph *node* (new ground) or is *attached* to an existing node n
 with an offset d (its pose in n's frame, from a verified registration of its local cloud on n's
-submap); its pose in ``map`` is pose(n) (+) d with the node's current estimate, recomputed whenever
-asked. The odometry since the last node the robot was at becomes one node-to-node factor (kind
-"odometry"), information-weighted-fused with the factor already between that pair (the old one is
-removed from iSAM2 through ``removeFactorIndices``), so the factor count stays bounded too.
+submap); its pose in ``map`` is pose(n) (+) d with the node's current estimate. The odometry since
+the last node the robot was at becomes one node-to-node factor (kind "odometry"), information-weighted
+fused with the one already between that pair (the old one leaves iSAM2 through ``removeFactorIndices``).
 
-Keyframe k, with the odometry step s from keyframe k-1 (which sits at node a with offset d):
-D = d (+) s (pose of k in a's frame, first-order covariance), predicted = pose(a) (+) D. The node b
-nearest to ``predicted`` within ``merge_distance`` / ``merge_angle`` (a *recent* node, created within
-``recent_travel`` m of travel, only within ``recent_merge_distance`` / ``recent_merge_angle``, below the
-keyframe spacing: driving on adds nodes, standing still does not) is the candidate; k attaches to b
-when its local cloud (k at ``predicted`` and its ``submap_keyframes`` predecessors at their estimates) registers on
-b's submap (:meth:`LoopCloser.register_to`: fitness, RMSE, uniqueness), the registration moves it
-less than ``max_correction`` / ``max_correction_angle`` from the prediction, and (b != a) the factor
-a -> b = D (+) r^-1 agrees with the one already there (``fuse_chi2``). A larger correction is first asked
-of up to ``second_opinions`` other near nodes (other passes): one that registers k within
-``max_correction`` of the prediction takes k (b's registration was an alias: ``second_opinion``); one
-that puts k where b's did (``agree_distance`` / ``agree_angle``) shows the prediction is what is off (k's
-offset), and k is *re-anchored* at b by b's registration, with no factor (``reanchored``; only within
-``merge_distance`` / ``merge_angle`` of the prediction). Otherwise the larger correction is a loop
-still to close only where the graph is unsure enough of a and b to be that far off (their iSAM2
-marginals); elsewhere the registration or k's offset is what is off (``refused_implausible``: on the
-30-minute repeated route mostly ~1 m corridor aliases). A refused k with a node near (mapped ground;
-not for a correction that may be a loop to close) stays on the odometry
-chain: it is placed at a with offset D (covariance composed on), while the chain has run at most
-``chain_distance`` m / ``chain_angle`` rad since the last node or registered attachment. Otherwise k
-becomes node n: with the standard wheel + ICP factors of ``OnlineBackend`` when k-1 is node n-1
-itself, else on one factor a -> n = D. Loops are searched for new nodes only (the loop closer sees the nodes).
+Keyframe k, with the odometry step s from keyframe k-1 (at node a with offset d): D = d (+) s,
+predicted = pose(a) (+) D. The nearest node b within ``merge_distance`` / ``merge_angle`` (a node made
+within ``recent_travel`` m only within ``recent_merge_distance`` / ``recent_merge_angle``) takes k when
+k's local cloud registers on b's submap (:meth:`LoopCloser.register_to`) within ``max_correction`` /
+``max_correction_angle`` of the prediction and the factor a -> b agrees with the one there
+(``fuse_chi2``). A larger correction is asked of up to ``second_opinions`` other near nodes: one that
+confirms the prediction takes k (``second_opinion``), one that agrees with b's registration re-anchors
+k at b without a factor (``reanchored``); else it is ``refused_correction`` (a loop still to close).
+A refused k in mapped ground stays on the odometry chain (at a with offset D) for ``chain_distance`` m /
+``chain_angle`` rad since the last verified placement (not a refused correction), and any k where
+``full_place_nodes`` nodes lie within ``full_place_distance`` / ``merge_angle`` of the prediction stays
+on it too (``place_full``: a route that only repeats stops adding nodes). Otherwise k becomes node n,
+on OnlineBackend's wheel + ICP factors when k-1 is node n-1, else on one factor a -> n = D; loops are
+searched for new nodes only. The rules and their measurements: docs/backend.md "Reduced pose graph".
 Poses (x m, y m, yaw rad) in ``map``; increments in the frame of their first pose with 3 x 3
 covariances in that frame (the convention of ``PoseGraph.add_between``).
 """
@@ -139,6 +130,10 @@ class ReducedGraph:
             self._place(a, delta, cov)
             self.outcomes["chained"] += 1
             return None
+        if self._place_is_full(predicted):
+            self._place(a, delta, cov)
+            self.outcomes["place_full"] += 1
+            return None
         if a == len(self.node_keyframe) - 1 and self.node_keyframe[a] == kf.key - 1:
             return self._chain_node(item)
         return self._edge_node(kf, a, delta, cov, compose(pose_a, delta))
@@ -214,7 +209,7 @@ class ReducedGraph:
         ``max_correction_angle`` that :meth:`_second_opinion` does not settle, the graph is too sure of a and b to be that far off
         (:meth:`_graph_may_be_off`; ``refused_implausible``: the registration or the keyframe's offset
         is off). A correction the graph's uncertainty allows is a loop still to close
-        (``refused_correction``): the keyframe becomes a node the loop closer sees."""
+        (``refused_correction``): the keyframe becomes a node the loop closer sees (unless its place is full)."""
         cfg = self.config
         poses = self.graph.poses()
         dist = np.hypot(poses[:, 0] - predicted[0], poses[:, 1] - predicted[1])
@@ -245,6 +240,18 @@ class ReducedGraph:
             self.outcomes["refused_inconsistent"] += 1
             return None, True
         return (b, r, cov_r), True
+
+    def _place_is_full(self, predicted) -> bool:
+        """Whether ``full_place_nodes`` nodes already lie within ``full_place_distance`` / ``merge_angle``
+        of the predicted pose (x, y m, yaw rad): a place mapped that often gets no more nodes, so a
+        repeated route stops adding them (the keyframe stays on the odometry chain from its node)."""
+        cfg = self.config
+        if cfg.full_place_nodes <= 0:
+            return False
+        poses = self.graph.poses()
+        near = ((np.hypot(poses[:, 0] - predicted[0], poses[:, 1] - predicted[1]) <= cfg.full_place_distance)
+                & (np.abs(wrap_angle(poses[:, 2] - predicted[2])) <= cfg.merge_angle))
+        return int(near.sum()) >= cfg.full_place_nodes
 
     @staticmethod
     def _correction(r, guess) -> np.ndarray:

@@ -269,6 +269,15 @@ backend:
     agree_angle: 0.03          # rad
     chain_distance: 1.0
     chain_angle: 0.5
+    # A keyframe that would become a node (any refusal, a too-large correction included) where
+    # full_place_nodes nodes already lie within full_place_distance m / merge_angle of its prediction stays
+    # on the odometry chain instead (outcome place_full; 0 = off): one node a pass at most 0.1 m away
+    # along the route's 0.2 m spacing, so 2 = the place was mapped by two passes. Six-hour repeated route
+    # (seed 1): 45 nodes after the budget instead of 194 (+4 per hour at the end instead of +35), whole-run
+    # ATE 0.0417 m instead of 0.0433; 60 / 120 minutes: 0.0447 / 0.0541 m against 0.0488 / 0.0456, inside the
+    # spread of a changed decision sequence. docs/performance.md "Six hours on the repeated route".
+    full_place_nodes: 2
+    full_place_distance: 0.1   # m
   memory:
     # glibc keeps freed chunks resident; malloc_trim(0) every N keyframes returns their whole pages to
     # the OS (no-op without glibc; 0 = never). docs/performance.md "Reduced graph: odometry chain, allocator".

@@ -178,6 +178,8 @@ backend:
     agree_angle: 0.03
     chain_distance: 1.0        # as slam.yaml (the odometry chain of a refused keyframe in mapped ground)
     chain_angle: 0.5
+    full_place_nodes: 2        # as slam.yaml (a place two passes mapped takes no more nodes)
+    full_place_distance: 0.1
   memory:
     trim_every_keyframes: 100  # as slam.yaml: malloc_trim(0) every 100 keyframes (glibc)
 frontend:

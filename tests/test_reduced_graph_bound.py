@@ -65,8 +65,8 @@ def aliased():
     items, truth = _laps(LAPS, seed=9)
     alias = set(range(BUDGET + 2, LAPS * LAP + 1, 4))
     out = {}
-    for name, opinions in (("on", None), ("off", 0)):
-        backend = _backend() if opinions is None else _backend(second_opinions=opinions)
+    for name, opinions in (("on", None), ("off", 0)):   # off: the rules before both (no full places either)
+        backend = _backend() if opinions is None else _backend(second_opinions=opinions, full_place_nodes=0)
         out[name] = (backend, _drive(backend, items, alias))
     return out, alias, truth
 
@@ -99,7 +99,7 @@ def test_an_odometry_slip_is_re_anchored_not_a_node():
     item = items[slip]
     items[slip] = dataclasses.replace(item, wheel_delta=item.wheel_delta + np.array([0.2, 0.0, 0.0]))
     counts = {}
-    for name, kw in (("on", {}), ("off", {"second_opinions": 0})):
+    for name, kw in (("on", {}), ("off", {"second_opinions": 0, "full_place_nodes": 0})):
         backend = _backend(**kw)
         _drive(backend, items, set())
         counts[name] = (backend.reduced.nodes, dict(backend.reduced.outcomes))
@@ -130,10 +130,11 @@ def test_no_re_anchoring_twice_in_a_row():
     """Two keyframes in a row registered 0.2 m further along by every node (agreeing aliases within
     merge_distance): the first is re-anchored, the second, whose prediction rests on that, is not (the
     rule before decides: a node), so aliases cannot walk the keyframes down a corridor; a later keyframe,
-    predicted off from that node, is re-anchored back onto the truth (measured: 2 re-anchored)."""
+    predicted off from that node, is re-anchored back onto the truth (measured: 2 re-anchored). Full
+    places off, so that the rule before is the one that makes nodes."""
     items, truth = _laps(3, seed=11)
     key = BUDGET + 15
-    backend = _backend()
+    backend = _backend(full_place_nodes=0)
     _drive(backend, items, {key, key + 1}, shift=0.2, every_node=True)
     red = backend.reduced
     assert red.outcomes["refused_correction"] == 1 and red.outcomes["reanchored"] >= 1, red.outcomes
@@ -147,3 +148,47 @@ def test_second_opinion_config_check():
 
     with pytest.raises(ValueError):
         ReducedGraphConfig(second_opinions=-1)
+    with pytest.raises(ValueError):
+        ReducedGraphConfig(full_place_nodes=-1)
+    with pytest.raises(ValueError):
+        ReducedGraphConfig(full_place_distance=0.0)
+
+
+def _refusing(backend: GraphBackend, items, refused: set[int]) -> list[int]:
+    """Feed every keyframe with every registration of the keys in ``refused`` refused (``ambiguous``:
+    the corridor's aliasing); returns the node count after each lap."""
+    backend.set_scan_source(lambda key: items[key].keyframe.xy)
+    loops, register_to, state = backend.loops, backend.loops.register_to, {"key": -1}
+
+    def register(b, query, guess):
+        if state["key"] in refused:
+            return "ambiguous", np.asarray(guess, dtype=np.float64), None, 0.0, float("nan")
+        return register_to(b, query, guess)
+
+    loops.register_to = register
+    nodes = []
+    for item in items:
+        state["key"] = item.keyframe.key
+        backend.update(item, SimpleNamespace(index=item.keyframe.key, t=item.keyframe.t))
+        if item.keyframe.key % LAP == 0 and item.keyframe.key:
+            nodes.append(len(backend.graph.keys))
+    return nodes
+
+
+def test_a_place_with_two_nodes_takes_no_more():
+    """Laps 3-5 with the registrations of a 10-keyframe stretch per lap refused (2 m, more than the
+    1 m chain_distance): the rule before ends the chain there with a node each lap. Laps 1-2 left two
+    nodes in every place (``full_place_nodes`` 2 within 0.1 m), so those keyframes stay on the odometry
+    chain instead (``place_full``): no node after the budget, the poses on the truth; with
+    ``full_place_nodes`` 0 the nodes come back."""
+    items, truth = _laps(LAPS, seed=9)
+    refused = {lap * LAP + 20 + k for lap in range(2, LAPS) for k in range(10)}
+    full = _backend()
+    nodes = _refusing(full, items, refused)
+    red = full.reduced
+    assert red.config.full_place_nodes == 2                      # the default (configs/slam.yaml)
+    assert red.outcomes["place_full"] >= 10 and red.nodes == BUDGET, red.outcomes
+    assert nodes[-1] == nodes[1] and _rms_after_budget(full, truth) < 0.05
+    off = _backend(full_place_nodes=0)
+    _refusing(off, items, refused)
+    assert off.reduced.nodes - BUDGET >= 3 and "place_full" not in off.reduced.outcomes, off.reduced.outcomes
